@@ -1,0 +1,72 @@
+"""Shared test settings: strict JAX, PRNG keys, the real-data directory."""
+
+import os
+import pathlib
+
+import jax
+import pytest
+
+
+jax.config.update("jax_numpy_rank_promotion", "raise")
+jax.config.update("jax_enable_x64", False)
+# A persistent compilation cache inside the clone keeps reruns fast.
+_CACHE_DIR = pathlib.Path(__file__).resolve().parent.parent / ".jax_cache"
+jax.config.update("jax_compilation_cache_dir", str(_CACHE_DIR))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+REPO_ROOT = pathlib.Path(__file__).resolve().parent.parent
+
+
+def data_dir_path() -> pathlib.Path:
+    """``VTP_DATA_DIR`` (default ``../shared/data`` relative to the repo root)."""
+    return pathlib.Path(os.environ.get("VTP_DATA_DIR", REPO_ROOT.parent / "shared" / "data"))
+
+
+def require_data() -> bool:
+    return os.environ.get("VTP_REQUIRE_DATA", "0") not in ("", "0", "false", "False")
+
+
+@pytest.fixture
+def key():
+    """A fresh typed PRNG key (same seed in every test: tests are deterministic)."""
+    return jax.random.key(0)
+
+
+@pytest.fixture
+def getkey():
+    """Returns a function that yields a new independent key on each call."""
+    state = {"key": jax.random.key(1234)}
+
+    def _next():
+        state["key"], sub = jax.random.split(state["key"])
+        return sub
+
+    return _next
+
+
+@pytest.fixture
+def data_dir():
+    """The real-data folder; skips (or fails with VTP_REQUIRE_DATA=1) when absent."""
+    path = data_dir_path()
+    if not path.is_dir():
+        msg = f"real data folder not found: {path} (set VTP_DATA_DIR)"
+        if require_data():
+            pytest.fail(msg)
+        pytest.skip(msg)
+    return path
+
+
+@pytest.fixture
+def data_file(data_dir):
+    """``data_file("calibration/calibration_shelf.json")`` -> path, skip/fail if missing."""
+
+    def _get(relative: str) -> pathlib.Path:
+        path = data_dir / relative
+        if not path.exists():
+            msg = f"real data file missing: {path}"
+            if require_data():
+                pytest.fail(msg)
+            pytest.skip(msg)
+        return path
+
+    return _get

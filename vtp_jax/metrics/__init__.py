@@ -1,0 +1,1 @@
+"""Evaluation metrics as pure numpy functions (PCP3D, MPJPE, Panoptic AP)."""

@@ -1,0 +1,1 @@
+"""Thin Flax Linen modules over the pure ops."""
