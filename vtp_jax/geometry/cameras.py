@@ -90,9 +90,17 @@ def stack_cameras(cameras: Sequence[Camera]) -> Camera:
     return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *cameras)
 
 
+def _lead(x: jax.Array, ndim: int) -> jax.Array:
+    """Reshapes a per-camera vector [D] to [1, ..., 1, D] for explicit broadcasting
+    (the package runs with ``jax_numpy_rank_promotion="raise"``)."""
+    x = jnp.asarray(x)
+    return jnp.reshape(x, (1,) * (ndim - 1) + x.shape[-1:])
+
+
 def world_to_camera(camera: Camera, points_mm: jax.Array) -> jax.Array:
-    """World points [..., 3] (mm) -> camera-frame points [..., 3] (mm)."""
-    return (points_mm - camera.T) @ jnp.swapaxes(camera.R, -1, -2)
+    """World points [..., 3] (mm) -> camera-frame points [..., 3] (mm) of one camera."""
+    points_mm = jnp.asarray(points_mm)
+    return (points_mm - _lead(camera.T, points_mm.ndim)) @ jnp.swapaxes(camera.R, -1, -2)
 
 
 def distort(camera: Camera, xy: jax.Array) -> jax.Array:
@@ -121,6 +129,7 @@ def project_points(camera: Camera, points_mm: jax.Array) -> tuple[jax.Array, jax
 
     References: VoxelPose ``cameras.project_pose`` (PROTOCOLS.md 1.2).
     """
+    points_mm = jnp.asarray(points_mm)
     if points_mm.shape[-1:] != (3,):
         raise ValueError(f"project_points: points must have shape [..., 3], got {points_mm.shape}")
     xc = world_to_camera(camera, points_mm)
@@ -130,5 +139,5 @@ def project_points(camera: Camera, points_mm: jax.Array) -> tuple[jax.Array, jax
     # gradients) stay finite; the mask says they are invalid.
     safe_depth = jnp.where(in_front, depth, 1.0) + REFERENCE_DEPTH_EPS
     xy = xc[..., :2] / safe_depth[..., None]
-    uv = distort(camera, xy) * camera.f + camera.c
+    uv = distort(camera, xy) * _lead(camera.f, xy.ndim) + _lead(camera.c, xy.ndim)
     return uv, in_front

@@ -12,17 +12,13 @@ breakdown table. Part indices 0..8 are ``LIMBS`` in order, part 9 is the torso.
 
 import numpy as np
 
+from vtp_jax.skeletons import JOINTS14_NAMES, NUM_JOINTS14  # noqa: F401  (re-exported)
+
 
 class MetricsInputError(ValueError):
     """An array handed to a metric has the wrong shape, dtype or values."""
 
 
-# Same spelling as vtp_jax.data.shelf_campus.JOINTS14_NAMES.
-JOINTS14_NAMES = (
-    "r_ankle", "r_knee", "r_hip", "l_hip", "l_knee", "l_ankle", "r_wrist", "r_elbow",
-    "r_shoulder", "l_shoulder", "l_elbow", "l_wrist", "bottom_head", "top_head",
-)
-NUM_JOINTS14 = len(JOINTS14_NAMES)
 NUM_COCO_JOINTS = 17
 # Joints 0..11 of the 14-joint skeleton, taken from these COCO-17 indices.
 COCO17_TO_JOINTS14 = (16, 14, 12, 11, 13, 15, 10, 8, 6, 5, 7, 9)
