@@ -91,3 +91,11 @@ class PoseBank:
             licences.extend(bank.licences)
         return cls(np.concatenate(poses), np.concatenate(vis), np.concatenate(ids),
                    tuple(sources), tuple(licences))
+
+
+if __name__ == "__main__":  # python -m vtp_jax.data.pose_bank build ...
+    import sys
+
+    from vtp_jax.data.pose_bank_cli import main
+
+    sys.exit(main())
