@@ -70,22 +70,29 @@ class VoxelGrid:
         ax, ay, az = self.axes_mm(center_mm)
         return jnp.stack(jnp.meshgrid(ax, ay, az, indexing="ij"), axis=-1)
 
+    def _constants(self, center_mm, ndim: int):
+        """(centre, size, N - 1) shaped [1, ..., 1, 3] for explicit broadcasting
+        (the package runs with ``jax_numpy_rank_promotion="raise"``)."""
+        shape = (1,) * (max(ndim, 1) - 1) + (3,)
+        center = jnp.asarray(self.center_mm if center_mm is None else center_mm, jnp.float32)
+        size = jnp.asarray(self.size_mm, jnp.float32)
+        denom = jnp.asarray(self.shape, jnp.float32) - 1.0
+        return center.reshape(shape), size.reshape(shape), denom.reshape(shape)
+
     def voxel_to_world(self, index, center_mm=None) -> jax.Array:
         """Continuous voxel indices [..., 3] -> world mm [..., 3].
 
         This is the reference proposal formula ``idx / (N - 1) * S + C - S / 2``.
         """
-        center = jnp.asarray(self.center_mm if center_mm is None else center_mm, jnp.float32)
-        size = jnp.asarray(self.size_mm, jnp.float32)
-        denom = jnp.asarray(self.shape, jnp.float32) - 1.0
-        return jnp.asarray(index, jnp.float32) / denom * size + center - size / 2
+        index = jnp.asarray(index, jnp.float32)
+        center, size, denom = self._constants(center_mm, index.ndim)
+        return index / denom * size + center - size / 2
 
     def world_to_voxel(self, points_mm, center_mm=None) -> jax.Array:
         """World mm [..., 3] -> continuous voxel indices [..., 3] (inverse of above)."""
-        center = jnp.asarray(self.center_mm if center_mm is None else center_mm, jnp.float32)
-        size = jnp.asarray(self.size_mm, jnp.float32)
-        denom = jnp.asarray(self.shape, jnp.float32) - 1.0
-        return (jnp.asarray(points_mm, jnp.float32) - center + size / 2) / size * denom
+        points_mm = jnp.asarray(points_mm, jnp.float32)
+        center, size, denom = self._constants(center_mm, points_mm.ndim)
+        return (points_mm - center + size / 2) / size * denom
 
     def with_center(self, center_mm) -> "VoxelGrid":
         """The same grid moved to a new (static) centre."""
