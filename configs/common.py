@@ -1,9 +1,9 @@
-"""Shared config pieces: capture spaces, the default model/optimiser settings,
-``parse_arg`` for ``get_config("a,b=1")`` variants, and ``validate`` which
-fails fast on configs that cannot work.
+"""Shared config pieces: ``base_config()`` with every field and its unit,
+``parse_arg`` for ``get_config("a,b=1")`` variants, and the capture spaces.
 
-Every geometric constant carries its unit in the name or comment: millimetres
-(mm) for world lengths, voxels for grid shapes, pixels (px) for images.
+Every geometric constant carries its unit in its name: millimetres (``_mm``) for
+world lengths, voxels for grid shapes (``_shape``), pixels (``_wh``) for images.
+``vtp_jax.training.experiment.validate_config`` checks a config before a run.
 """
 
 import ml_collections
@@ -30,7 +30,7 @@ def parse_arg(arg, **defaults):
     return out
 
 
-# Capture spaces of PROTOCOLS.md 1.5 (centre and size in mm, CPN grid in voxels).
+# Capture spaces of PROTOCOLS.md 1.5: centre and size in mm, CPN grid in voxels.
 SPACES = {
     "shelf": dict(center_mm=(450.0, -320.0, 800.0), size_mm=(8000.0, 8000.0, 2000.0),
                   cpn_shape=(80, 80, 20)),
@@ -38,4 +38,95 @@ SPACES = {
                    cpn_shape=(80, 80, 20)),
     "panoptic": dict(center_mm=(0.0, -500.0, 800.0), size_mm=(8000.0, 8000.0, 2000.0),
                      cpn_shape=(80, 80, 20)),
+    # The built-in demo rig (vtp_jax.data.rigs.default_rig): an 8 x 8 m room.
+    "builtin": dict(center_mm=(0.0, 0.0, 1000.0), size_mm=(8000.0, 8000.0, 2000.0),
+                    cpn_shape=(32, 32, 8)),
 }
+
+
+def base_config() -> ml_collections.ConfigDict:
+    """Every field a run reads, at paper scale for Shelf; datasets override."""
+    c = ml_collections.ConfigDict()
+    c.seed = 0
+
+    c.data = ml_collections.ConfigDict()
+    c.data.rig = "shelf"  # "builtin" | "shelf" | "campus" | a calibration file path
+    c.data.builtin_num_cameras = 4  # cameras of the built-in rig
+    c.data.pose_source = "procedural"  # "procedural" | a pose-bank .npz | a VoxelPose .pkl
+    c.data.procedural_num_poses = 2000
+    c.data.scene = "shelf"  # "shelf" | "campus" | "generic"
+    c.data.input_wh = (800, 608)  # network input, px
+    c.data.heatmap_wh = (200, 152)  # heatmap, px (stride 4)
+    c.data.num_joints = 17
+    c.data.max_people = 10  # P_max (padded persons)
+    c.data.num_workers = 1  # data threads ahead of the train step
+    c.data.val_seed = 10_000  # held-out synthetic validation (never the test set)
+    c.data.val_samples = 32
+    c.data.noise = ml_collections.ConfigDict(dict(
+        enabled=False, jitter_std_px=2.0, missed_joint_prob=0.02, limb_swap_prob=0.02,
+        partial_person_prob=0.03, false_positive_prob=0.05))
+
+    c.space = ml_collections.ConfigDict(SPACES["shelf"])
+
+    c.cube = ml_collections.ConfigDict()
+    c.cube.size_mm = (2000.0, 2000.0, 2000.0)  # per-proposal cube edge, mm
+    c.cube.shape = (30, 30, 30)  # voxels
+
+    c.model = ml_collections.ConfigDict()
+    c.model.name = "vtp"  # "vtp" | "voxelpose"
+    c.model.head_preset = "released"  # see vtp_jax.models.vtp_head.VTP_HEAD_PRESETS
+    c.model.head_options = ml_collections.ConfigDict()  # VTPHead keyword overrides
+    c.model.cpn_widths = (16, 32, 64, 128)
+    c.model.max_proposals = 10
+    c.model.threshold = 0.1
+    c.model.align_corners = True  # VoxelPose sampling; False = the released VTP's
+    c.model.stop_gradient = True  # VTP detaches the projected cubes
+    c.model.use_gt_roots = False
+
+    c.train = ml_collections.ConfigDict()
+    c.train.steps = 90_000  # 30 epochs x 3000 samples at batch 1
+    c.train.batch_size = 1
+    c.train.learning_rate = 1e-4
+    c.train.schedule = "constant"
+    c.train.warmup_steps = 0
+    c.train.clip_norm = 0.0  # 0: no clipping (the reference)
+    c.train.cpn_schedule = "summed"  # "summed" | "every_n" (VTP: CPN loss every 4th step)
+    c.train.cpn_every_n = 4
+    # "cpn": the head trains on matched CPN proposals (reference); "gt_snapped": on GT
+    # roots snapped to the CPN grid (faster start; see experiment.make_loss_fn).
+    c.train.head_proposals = "cpn"
+    c.train.checkpoint_every = 1000
+    c.train.keep = 3
+    c.train.log_every = 100
+    c.train.eval_every = 5000
+    c.train.max_consecutive_skips = 10
+
+    c.eval = ml_collections.ConfigDict()
+    c.eval.dataset = "synthetic"  # "synthetic" | "shelf" | "campus"
+    c.eval.data_dir = ""  # VoxelPose release layout folder
+    c.eval.calibration = ""  # override of the calibration file
+    c.eval.batch_size = 4
+    c.eval.use_all_slots = True  # the released VTP protocol (PROTOCOLS.md 2.5 item 4)
+    return c
+
+
+def apply_cpu_scale(c, *, voxelpose: bool = False) -> None:
+    """Shrinks a paper-scale config to train in about an hour on 2 CPU cores: a
+    40x40x12-voxel CPN grid (about 200 mm pitch on Shelf), 16^3 person cubes (133 mm
+    pitch), the ``cpu-small`` head, narrower V2V widths, batch 2."""
+    c.space.cpn_shape = (40, 40, 12)  # voxels
+    c.cube.shape = (16, 16, 16)  # voxels over the 2000 mm cube
+    c.model.cpn_widths = (8, 16, 32, 64)
+    if not voxelpose:
+        c.model.head_preset = "cpu-small"
+        c.model.head_options = ml_collections.ConfigDict()
+    c.train.head_proposals = "gt_snapped"
+    c.train.steps = 6000
+    c.train.batch_size = 2
+    c.train.learning_rate = 5e-4
+    c.train.schedule = "warmup_cosine"
+    c.train.warmup_steps = 200
+    c.train.clip_norm = 1.0
+    c.train.checkpoint_every = 250
+    c.train.eval_every = 1000
+    c.train.log_every = 50

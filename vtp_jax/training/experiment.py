@@ -1,0 +1,377 @@
+"""Builds a run from a config: rig, pose source, grids, model, data, loss and predict fns.
+
+This is the only place (with ``evaluation``) that reads a config; everything it
+calls takes explicit keyword arguments. ``train_and_evaluate(config, workdir)`` is
+what ``train.py`` runs.
+
+Loss (one summed loss, the "summed" CPN schedule by default; PROTOCOLS.md 1.8):
+``pose_l1 + w(step) * cpn_mse`` where ``w`` is 1 every step, or 1 every n-th step
+with ``train.cpn_schedule="every_n"`` (VTP's schedule). The CPN parameters only see
+the CPN loss (proposal centres carry no gradient) and the head only the pose loss,
+so summing the two does not mix their gradients.
+
+Batches: a frame is the unit of ``VTPNet``; a batch of B frames is vmapped with
+``axis_name="batch"`` so masked BatchNorm statistics pool every valid proposal of
+the batch (see ``vtp_jax.models.detector``).
+"""
+
+import functools
+import logging
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from vtp_jax import losses
+from vtp_jax.data import pipeline, rigs, synthetic
+from vtp_jax.data.detector_noise import DetectorNoise
+from vtp_jax.data.pose_bank import PoseBank
+from vtp_jax.geometry.cameras import Camera, project_points, stack_cameras
+from vtp_jax.geometry.voxels import VoxelGrid
+from vtp_jax.models.registry import get_model
+from vtp_jax.training import loop, optim
+
+
+class ConfigError(ValueError):
+    """A config that cannot produce a working run."""
+
+
+# ----------------------------------------------------------------------------- building
+
+
+def build_cameras(config) -> tuple[Camera, list[str]]:
+    """The V-stacked cameras of ``config.data.rig`` and their names."""
+    rig = config.data.rig
+    if rig == "builtin":
+        space = config.space
+        cams = rigs.default_rig(int(config.data.builtin_num_cameras),
+                                space_size_mm=tuple(space.size_mm[:2]),
+                                center_mm=tuple(space.center_mm[:2]))
+        names = [f"cam{i}" for i in range(cams.R.shape[0])]
+        return cams, names
+    from vtp_jax.data.calibration import load_calibration  # file formats: lazy import
+
+    path = {"shelf": "calibration/calibration_shelf.json",
+            "campus": "calibration/calibration_campus.json",
+            "panoptic": "panoptic/160906_band1/calibration_160906_band1.json"}.get(rig)
+    if path is not None:
+        import os
+
+        data_dir = pathlib.Path(os.environ.get("VTP_DATA_DIR", "../shared/data"))
+        path = data_dir / path
+    cams = load_calibration(path or rig)
+    return stack_cameras(list(cams.values())), list(cams)
+
+
+def build_pose_bank(config) -> PoseBank:
+    source = config.data.pose_source
+    if source == "procedural":
+        from vtp_jax.data.procedural_poses import procedural_pose_bank
+
+        return procedural_pose_bank(int(config.data.procedural_num_poses), seed=config.seed)
+    if str(source).endswith(".pkl"):
+        from vtp_jax.data.pose_sources import bank_from_voxelpose_pkl
+
+        return bank_from_voxelpose_pkl(source)
+    return PoseBank.load(source)
+
+
+def build_grids(config) -> tuple[VoxelGrid, VoxelGrid]:
+    """(capture grid of the CPN, per-proposal cube grid centred at the origin)."""
+    s = config.space
+    capture = VoxelGrid(tuple(s.center_mm), tuple(s.size_mm), tuple(s.cpn_shape))
+    cube = VoxelGrid((0.0, 0.0, 0.0), tuple(config.cube.size_mm), tuple(config.cube.shape))
+    return capture, cube
+
+
+def build_model(config, *, batch_axis: bool = True):
+    capture, cube = build_grids(config)
+    m = config.model
+    head_options = dict(m.head_options)
+    if m.name == "vtp":
+        head_options.setdefault("cube_shape", tuple(config.cube.shape))
+    if batch_axis:
+        head_options["bn_axis_name"] = "batch"
+    kwargs = dict(num_joints=int(config.data.num_joints), head_options=head_options,
+                  capture_grid=capture, cube_grid=cube, input_wh=tuple(config.data.input_wh),
+                  max_proposals=int(m.max_proposals), threshold=float(m.threshold),
+                  cpn_widths=tuple(m.cpn_widths), use_gt_roots=bool(m.use_gt_roots),
+                  align_corners=bool(m.align_corners), stop_gradient=bool(m.stop_gradient),
+                  bn_axis_name="batch" if batch_axis else None)
+    if m.name == "vtp":
+        kwargs["head_preset"] = m.head_preset
+    return get_model(m.name, **kwargs)
+
+
+def build_noise(config) -> DetectorNoise | None:
+    n = config.data.noise
+    if not n.enabled:
+        return None
+    return DetectorNoise(jitter_std_px=n.jitter_std_px, missed_joint_prob=n.missed_joint_prob,
+                         limb_swap_prob=n.limb_swap_prob,
+                         partial_person_prob=n.partial_person_prob,
+                         false_positive_prob=n.false_positive_prob)
+
+
+def build_optimizer(config):
+    t = config.train
+    return optim.make_optimizer(t.learning_rate, t.schedule, total_steps=int(t.steps),
+                                warmup_steps=int(t.warmup_steps),
+                                clip_norm=float(t.clip_norm) or None,
+                                cpn_schedule=t.cpn_schedule, cpn_every_n=int(t.cpn_every_n))
+
+
+def build_scene(config, cameras, capture):
+    scene = config.data.scene
+    if scene == "shelf":
+        return synthetic.SHELF_SCENE
+    if scene == "campus":
+        return synthetic.CAMPUS_SCENE
+    if scene == "generic":
+        return synthetic.generic_scene_config(
+            cameras, capture, num_people=(1, min(5, int(config.data.max_people))))
+    raise ConfigError(f"config.data.scene: expected 'shelf', 'campus' or 'generic', got {scene!r}")
+
+
+def build_dataset(config, cameras, bank, *, seed: int) -> pipeline.SyntheticDataset:
+    capture, _ = build_grids(config)
+    return pipeline.SyntheticDataset(
+        bank=bank, cameras=cameras, scene_config=build_scene(config, cameras, capture),
+        capture_grid=capture, input_wh=tuple(config.data.input_wh),
+        heatmap_wh=tuple(config.data.heatmap_wh), max_people=int(config.data.max_people),
+        noise=build_noise(config), seed=int(seed))
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def validate_config(config, cameras: Camera | None = None) -> None:
+    """Fails fast, with the field name, on configs that cannot run."""
+    s, c, m = config.space, config.cube, config.model
+    for name, shape in (("space.cpn_shape", s.cpn_shape), ("cube.shape", c.shape)):
+        if len(shape) != 3 or any(int(n) < 2 for n in shape):
+            raise ConfigError(f"config.{name}: expected 3 voxel counts >= 2, got {tuple(shape)}")
+    uses_v2v = [("space.cpn_shape", s.cpn_shape)] if not m.use_gt_roots else []
+    if m.name == "voxelpose":
+        uses_v2v.append(("cube.shape", c.shape))
+    for name, shape in uses_v2v:
+        if any(int(n) % 4 for n in shape):
+            raise ConfigError(f"config.{name}={tuple(shape)}: the V2V network pools twice, so "
+                              f"every axis must be divisible by 4")
+    if m.name == "vtp":
+        from vtp_jax.models.vtp_head import VTP_HEAD_PRESETS
+
+        if m.head_preset not in VTP_HEAD_PRESETS:
+            raise ConfigError(f"config.model.head_preset={m.head_preset!r}: expected one of "
+                              f"{sorted(VTP_HEAD_PRESETS)}")
+        head = {**VTP_HEAD_PRESETS[m.head_preset], **dict(m.head_options)}
+        tokens = int(np.prod(c.shape))
+        bucket = int(head.get("bucket_size", 0))
+        if head.get("attention", "sinkhorn") in ("sinkhorn", "local") and tokens % bucket:
+            raise ConfigError(f"config.cube.shape={tuple(c.shape)} gives {tokens} tokens, not "
+                              f"divisible by the bucket size {bucket} "
+                              f"(config.model.head_options.bucket_size)")
+    elif m.name != "voxelpose":
+        raise ConfigError(f"config.model.name={m.name!r}: expected 'vtp' or 'voxelpose'")
+    if any(v <= 0 for v in s.size_mm) or any(v <= 0 for v in c.size_mm):
+        raise ConfigError("config.space.size_mm and config.cube.size_mm must be positive (mm)")
+    if max(s.size_mm) < 100.0:
+        raise ConfigError(f"config.space.size_mm={tuple(s.size_mm)} looks like metres; "
+                          f"sizes are in mm (e.g. 8000 for 8 m)")
+    if cameras is not None:
+        _check_space_seen(config, cameras)
+
+
+def _check_space_seen(config, cameras: Camera) -> None:
+    """The capture-space centre must project inside at least two cameras."""
+    centre = jnp.asarray(config.space.center_mm, jnp.float32)
+    uv, in_front = jax.vmap(project_points, in_axes=(0, None))(cameras, centre)
+    wh = jnp.asarray(cameras.image_wh)
+    inside = in_front & jnp.all((uv >= 0) & (uv < wh), axis=-1)
+    if int(inside.sum()) < min(2, int(inside.shape[0])):
+        raise ConfigError(f"config.space.center_mm={tuple(config.space.center_mm)} is seen by "
+                          f"{int(inside.sum())} of {inside.shape[0]} cameras; a capture space "
+                          f"must be seen by at least 2 (check the space centre, the units (mm) "
+                          f"and the world axes (z up))")
+
+
+# ----------------------------------------------------------------------------- steps
+
+
+HEAD_PROPOSALS = ("cpn", "gt_snapped")
+
+
+def snap_to_grid(points_mm: jax.Array, grid: VoxelGrid) -> jax.Array:
+    """The grid node nearest to each point [..., 3] (mm): where a perfect CPN proposes."""
+    index = jnp.clip(jnp.round(grid.world_to_voxel(points_mm)), 0,
+                     jnp.asarray(grid.shape, jnp.float32) - 1)
+    return grid.voxel_to_world(index)
+
+
+def make_loss_fn(model, cameras: Camera, *, cpn_schedule="summed", cpn_every_n=4,
+                 head_proposals="cpn"):
+    """``loss_fn(params, batch_stats, batch, key, step)`` for ``loop.train``.
+
+    ``head_proposals``: "cpn" trains the head on the CPN's proposals matched to GT
+    within 500 mm (the reference); "gt_snapped" trains it on every GT root snapped to
+    the CPN grid (a departure that makes short CPU runs useful: the head learns from
+    step one, on cubes centred as a converged CPN would centre them).
+    """
+    if head_proposals not in HEAD_PROPOSALS:
+        raise ConfigError(f"config.train.head_proposals={head_proposals!r}: expected one of "
+                          f"{HEAD_PROPOSALS}")
+
+    def per_frame(params, batch_stats, frame, key):
+        dropout_key, gumbel_key = jax.random.split(key)
+        extra = {}
+        if head_proposals == "gt_snapped":
+            extra = dict(head_centers_mm=snap_to_grid(frame["roots_mm"], model.capture_grid),
+                         head_valid=frame["person_valid"])
+        out, mutated = model.apply(
+            {"params": params, "batch_stats": batch_stats}, frame["heatmaps"], cameras,
+            train=True, gt_roots_mm=frame["roots_mm"], gt_valid=frame["person_valid"],
+            rngs={"dropout": dropout_key, "gumbel": gumbel_key}, mutable=["batch_stats"],
+            **extra)
+        matched = jnp.maximum(out["gt_index"], 0)
+        gt_joints = frame["joints_mm"][matched]  # [K, J, 3]
+        gt_vis = frame["joints_vis"][matched]  # [K, J]
+        pose = losses.pose_l1_loss(out["joints_mm"], gt_joints, gt_vis, out["valid"])
+        cpn = (losses.cpn_loss(out["root_volume"], frame["cpn_target"])
+               if out["root_volume"] is not None else jnp.zeros(()))
+        return pose, cpn, jnp.sum(out["valid"]), mutated["batch_stats"]
+
+    def loss_fn(params, batch_stats, batch, key, step):
+        keys = jax.random.split(key, batch["heatmaps"].shape[0])
+        pose, cpn, num_valid, new_stats = jax.vmap(
+            per_frame, in_axes=(None, None, 0, 0), axis_name="batch")(
+                params, batch_stats, batch, keys)
+        # Running mean over all matched proposals of the batch (PROTOCOLS.md 1.6).
+        weights = num_valid.astype(jnp.float32)
+        pose_loss = jnp.sum(pose * weights) / jnp.maximum(jnp.sum(weights), 1.0)
+        cpn_loss = jnp.mean(cpn)
+        w = optim.cpn_loss_weight(step, cpn_schedule, cpn_every_n)
+        loss = pose_loss + w * cpn_loss
+        new_stats = jax.tree.map(lambda x: x[0], new_stats)  # identical copies per frame
+        metrics = {"loss": loss, "pose_l1_mm": pose_loss, "cpn_mse": cpn_loss,
+                   "matched_proposals": jnp.mean(weights)}
+        return loss, (new_stats, metrics)
+
+    return loss_fn
+
+
+def make_predict_fn(model, cameras: Camera):
+    """``predict(variables, heatmaps [B, V, J, H, W], roots=None, valid=None) -> outputs``.
+
+    Evaluation is deterministic: no dropout, and no Gumbel noise unless the head was
+    built with ``stochastic_eval=True`` (the released library's behaviour).
+    """
+
+    @jax.jit
+    def predict(variables, heatmaps, roots=None, valid=None):
+        def one(h, r, v):
+            out = model.apply(variables, h, cameras, train=False, gt_roots_mm=r, gt_valid=v)
+            out.pop("joint_volumes")
+            return out
+
+        return jax.vmap(one)(heatmaps, roots, valid)
+
+    return predict
+
+
+def make_init_fn(model, cameras: Camera, example: dict):
+    def init_fn(key):
+        params_key, dropout_key, gumbel_key = jax.random.split(key, 3)
+        variables = model.init({"params": params_key, "dropout": dropout_key,
+                                "gumbel": gumbel_key}, example["heatmaps"][0], cameras,
+                               train=False, gt_roots_mm=example["roots_mm"][0],
+                               gt_valid=example["person_valid"][0])
+        return {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}
+
+    return init_fn
+
+
+# ----------------------------------------------------------------------------- the run
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict:
+    """Trains ``config`` in ``workdir`` (resuming if possible), then evaluates.
+
+    Returns the final evaluation results (a dict of numbers).
+    """
+    from vtp_jax import evaluation  # evaluation imports this module
+
+    workdir = pathlib.Path(workdir)
+    cameras, _ = build_cameras(config)
+    validate_config(config, cameras)
+    bank = build_pose_bank(config)
+    dataset = build_dataset(config, cameras, bank, seed=config.seed)
+    model = build_model(config)
+    batch_size = int(config.train.batch_size)
+    example = pipeline.stack_samples([dataset.sample(0)])
+    t = config.train
+    tx = build_optimizer(config)
+    loss_fn = make_loss_fn(model, cameras, cpn_schedule=t.cpn_schedule,
+                           cpn_every_n=int(t.cpn_every_n), head_proposals=t.head_proposals)
+    batch_fn = _batch_fn(dataset, batch_size, int(config.data.num_workers))
+    val = evaluation.SyntheticValidation(config, cameras, bank)
+    eval_fn = functools.partial(val.evaluate_state, build_model(config, batch_axis=False))
+    state = loop.train(
+        workdir=workdir, init_fn=make_init_fn(model, cameras, example), loss_fn=loss_fn,
+        batch_fn=batch_fn, tx=tx, num_steps=int(t.steps), batch_size=batch_size,
+        seed=int(config.seed), checkpoint_every=int(t.checkpoint_every), keep=int(t.keep),
+        max_consecutive_skips=int(t.max_consecutive_skips), eval_fn=eval_fn,
+        eval_every=int(t.eval_every) or None, config=config, log_every=int(t.log_every))
+    logging.info("finished at step %d", int(state.step))
+    return eval_fn(state)
+
+
+def _batch_fn(dataset, batch_size: int, num_workers: int):
+    """``batch_fn(step)``: the batch of ``step``, made ahead by a background iterator.
+
+    The iterator is restarted whenever the requested step is not the next one (e.g.
+    after a resume), so batches stay a pure function of the step.
+    """
+    state = {"next": None, "it": None}
+
+    def batch_fn(step):
+        if state["next"] != step:
+            state["it"] = pipeline.batch_iterator(dataset, batch_size, step * batch_size,
+                                                  num_workers=num_workers)
+        state["next"] = step + 1
+        return next(state["it"])
+
+    return batch_fn
+
+
+def example_batch(config, num_views: int) -> dict:
+    """Zeros with the shapes of one batch item (enough for ``init`` / ``eval_shape``)."""
+    w, h = config.data.heatmap_wh
+    j, p = int(config.data.num_joints), int(config.data.max_people)
+    return {"heatmaps": np.zeros((1, num_views, j, h, w), np.float32),
+            "roots_mm": np.zeros((1, p, 3), np.float32),
+            "person_valid": np.zeros((1, p), bool)}
+
+
+def restore_variables(config, checkpoint_dir) -> tuple[dict, int]:
+    """``({"params", "batch_stats"}, step)`` of the latest usable checkpoint in a workdir.
+
+    Raises ``checkpointing.CheckpointError`` (naming the directory) when there is no
+    usable checkpoint.
+    """
+    from vtp_jax.training import checkpointing
+    from vtp_jax.training.state import abstract_train_state
+
+    cameras, _ = build_cameras(config)
+    model = build_model(config)
+    init_fn = make_init_fn(model, cameras, example_batch(config, int(cameras.R.shape[0])))
+    tx = build_optimizer(config)
+    abstract = abstract_train_state(init_fn, tx, key=jax.random.key(0))
+    restored = checkpointing.restore_latest(checkpoint_dir, abstract.to_dict(), quarantine=False)
+    if restored is None:
+        raise checkpointing.CheckpointError(
+            f"{checkpointing.checkpoint_dir(checkpoint_dir)}: no checkpoint found (expected "
+            f"step folders written by train.py --workdir {checkpoint_dir})")
+    tree, step = restored
+    return {"params": tree["params"], "batch_stats": tree["batch_stats"]}, int(step)
