@@ -77,6 +77,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.model.head_preset = "released"  # see vtp_jax.models.vtp_head.VTP_HEAD_PRESETS
     c.model.head_options = ml_collections.ConfigDict()  # VTPHead keyword overrides
     c.model.cpn_widths = (16, 32, 64, 128)
+    c.model.cpn_front_kernel = 7  # voxels; the reference V2V's k7 front conv
     c.model.max_proposals = 10
     c.model.threshold = 0.1
     c.model.align_corners = True  # VoxelPose sampling; False = the released VTP's
@@ -117,6 +118,7 @@ def apply_cpu_scale(c, *, voxelpose: bool = False) -> None:
     c.space.cpn_shape = (40, 40, 12)  # voxels
     c.cube.shape = (16, 16, 16)  # voxels over the 2000 mm cube
     c.model.cpn_widths = (8, 16, 32, 64)
+    c.model.cpn_front_kernel = 3
     if not voxelpose:
         c.model.head_preset = "cpu-small"
         c.model.head_options = ml_collections.ConfigDict()

@@ -23,6 +23,7 @@ def get_config(arg=None):
     c.cube.shape = (8, 8, 8)  # voxels over the 2000 mm cube (cpu-tiny head)
     c.model.head_preset = a.head
     c.model.cpn_widths = (8, 16, 32, 32)
+    c.model.cpn_front_kernel = 3
     c.model.max_proposals = 5
     c.model.threshold = 0.3
     c.train.steps = a.steps

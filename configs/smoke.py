@@ -24,6 +24,7 @@ def get_config(arg=None):
     c.cube.shape = (8, 8, 8)
     c.model.head_preset = "cpu-tiny"
     c.model.cpn_widths = (4, 8, 8, 8)
+    c.model.cpn_front_kernel = 3
     c.model.max_proposals = 3
     c.train.steps = a.steps
     c.train.head_proposals = "gt_snapped"

@@ -97,7 +97,8 @@ def build_model(config, *, batch_axis: bool = True):
     kwargs = dict(num_joints=int(config.data.num_joints), head_options=head_options,
                   capture_grid=capture, cube_grid=cube, input_wh=tuple(config.data.input_wh),
                   max_proposals=int(m.max_proposals), threshold=float(m.threshold),
-                  cpn_widths=tuple(m.cpn_widths), use_gt_roots=bool(m.use_gt_roots),
+                  cpn_widths=tuple(m.cpn_widths),
+                  cpn_front_kernel=int(m.cpn_front_kernel), use_gt_roots=bool(m.use_gt_roots),
                   align_corners=bool(m.align_corners), stop_gradient=bool(m.stop_gradient),
                   bn_axis_name="batch" if batch_axis else None)
     if m.name == "vtp":

@@ -1,0 +1,191 @@
+"""Thin Flax modules around ``vtp_jax.ops.attention``: the Sinkhorn self-attention layer, the
+pre-LayerNorm transformer block of ``sinkhorn-transformer`` 0.11.4 and a stack of blocks.
+
+Inputs are one sequence ``x [L, dim]`` or a batch ``x [B, L, dim]``: the projections broadcast
+over B and the attention op is ``jax.vmap``-ed inside, with an independent Gumbel key per
+example (split from the module's ``"gumbel"`` RNG stream). Initialisation mimics PyTorch's
+``nn.Linear`` default (uniform +-1/sqrt(fan_in) for kernels and biases), as VTP used it.
+"""
+
+from collections.abc import Callable, Mapping
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from vtp_jax.ops import attention as attention_ops
+
+
+# PyTorch nn.Linear default: kaiming_uniform(a=sqrt(5)) == U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
+torch_kernel_init = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
+
+
+def torch_bias_init(fan_in: int):
+    """U(-1/sqrt(fan_in), 1/sqrt(fan_in)), PyTorch's nn.Linear bias default."""
+    bound = fan_in**-0.5
+
+    def init(key, shape, dtype=jnp.float32):
+        return jax.random.uniform(key, shape, dtype, -bound, bound)
+
+    return init
+
+
+def _dense(features: int, fan_in: int, *, use_bias: bool, name: str) -> nn.Dense:
+    return nn.Dense(
+        features, use_bias=use_bias, kernel_init=torch_kernel_init,
+        bias_init=torch_bias_init(fan_in), name=name,
+    )
+
+
+def _options(attention_options) -> dict:
+    """A frozen dict / mapping / tuple of (name, value) pairs -> a plain dict."""
+    if isinstance(attention_options, Mapping):
+        return dict(attention_options)
+    return dict(tuple(attention_options))
+
+
+class SinkhornSelfAttention(nn.Module):
+    """Multi-head self-attention with a pluggable attention op (default: Sinkhorn buckets).
+
+    Q = x W_q (no bias), [K, V] = x W_kv (no bias), out = O W_o + b_o (PROTOCOLS 3.2).
+
+    Attributes:
+      dim: model width (input and output channels).
+      heads: number of heads H.
+      dim_head: head width D (default dim // heads).
+      attention: a name of ``ATTENTION_FNS`` or a callable
+        ``fn(q, k, v, *, key=None, deterministic=False)``.
+      attention_options: options bound to the named op (a FrozenDict or a tuple of
+        (name, value) pairs, e.g. ``(("bucket_size", 120),)``). With
+        ``sort_net="simple"`` the module owns the learned ``sort_weight`` [H, 2D, L/T]
+        (N(0, 1) init as the library), so L is fixed at init.
+    """
+
+    dim: int
+    heads: int
+    dim_head: int | None = None
+    attention: str | Callable = "sinkhorn"
+    attention_options: Mapping | tuple = ()
+
+    @nn.compact
+    def __call__(self, x: jax.Array, *, deterministic: bool) -> jax.Array:
+        """x [L, dim] or [B, L, dim] -> same shape. Gumbel noise only if not deterministic."""
+        if x.ndim not in (2, 3) or x.shape[-1] != self.dim:
+            raise ValueError(
+                f"SinkhornSelfAttention: x must be [L, {self.dim}] or [B, L, {self.dim}], "
+                f"got {x.shape}"
+            )
+        dim_head = self.dim_head or self.dim // self.heads
+        inner = self.heads * dim_head
+        q = _dense(inner, self.dim, use_bias=False, name="to_q")(x)
+        kv = _dense(2 * inner, self.dim, use_bias=False, name="to_kv")(x)
+        k, v = jnp.split(kv, 2, axis=-1)  # torch chunk(2): first half keys
+        split_heads = lambda t: t.reshape(*t.shape[:-1], self.heads, dim_head)  # noqa: E731
+        q, k, v = map(split_heads, (q, k, v))  # [..., L, H, D]
+
+        options = _options(self.attention_options)
+        if self.attention == "sinkhorn" and options.get("sort_net") == "simple":
+            buckets = x.shape[-2] // options["bucket_size"]
+            options["sort_weight"] = self.param(
+                "sort_weight", nn.initializers.normal(1.0), (self.heads, 2 * dim_head, buckets)
+            )
+        fn = attention_ops.get_attention_fn(self.attention, **options)
+        key = None
+        if not deterministic and self._wants_key(options):
+            if not self.has_rng("gumbel"):
+                raise ValueError(
+                    "SinkhornSelfAttention: Gumbel noise needs rngs={'gumbel': key} in "
+                    "init/apply, or deterministic=True"
+                )
+            key = self.make_rng("gumbel")
+
+        def one(q, k, v, key):
+            return fn(q, k, v, key=key, deterministic=deterministic)
+
+        if x.ndim == 3:
+            keys = None if key is None else jax.random.split(key, x.shape[0])
+            out = jax.vmap(one)(q, k, v, keys)  # [B, L, H, D]
+        else:
+            out = one(q, k, v, key)  # [L, H, D]
+        out = out.reshape(*out.shape[:-2], inner)
+        return _dense(self.dim, inner, use_bias=True, name="to_out")(out)
+
+    def _wants_key(self, options: dict) -> bool:
+        if callable(self.attention):
+            return self.has_rng("gumbel")  # hand user ops a key when one is available
+        return (
+            self.attention == "sinkhorn"
+            and options.get("noise", True)
+            and not options.get("non_permutative", False)
+        )
+
+
+class SinkhornTransformerBlock(nn.Module):
+    """Pre-norm block: X += Attn(LN X); X += FF(LN X), FF = W2 GELU(W1 x) (PROTOCOLS 3.1).
+
+    LayerNorm eps 1e-5 (PyTorch default), exact erf GELU, hidden ``ff_mult * dim``, no
+    dropout (all zero in VTP), no final norm. For dim 256 this is 0.789 M parameters.
+    """
+
+    dim: int
+    heads: int
+    dim_head: int | None = None
+    ff_mult: int = 4
+    attention: str | Callable = "sinkhorn"
+    attention_options: Mapping | tuple = ()
+
+    @nn.compact
+    def __call__(self, x: jax.Array, *, deterministic: bool) -> jax.Array:
+        """x [L, dim] or [B, L, dim] -> same shape."""
+        h = nn.LayerNorm(epsilon=1e-5, name="attn_norm")(x)
+        x = x + SinkhornSelfAttention(
+            self.dim, self.heads, self.dim_head, self.attention, self.attention_options,
+            name="attn",
+        )(h, deterministic=deterministic)
+        h = nn.LayerNorm(epsilon=1e-5, name="ff_norm")(x)
+        hidden = self.ff_mult * self.dim
+        h = _dense(hidden, self.dim, use_bias=True, name="ff_in")(h)
+        h = nn.gelu(h, approximate=False)
+        return x + _dense(self.dim, hidden, use_bias=True, name="ff_out")(h)
+
+
+class _RematBlock(SinkhornTransformerBlock):
+    """The same block with a positional ``deterministic`` so nn.remat can mark it static."""
+
+    def __call__(self, x, deterministic):  # noqa: D102
+        return super().__call__(x, deterministic=deterministic)
+
+
+class SinkhornTransformer(nn.Module):
+    """``depth`` stacked ``SinkhornTransformerBlock``s (the library's SinkhornTransformer).
+
+    Attributes:
+      depth: number of blocks (VTP: 1).
+      remat: rematerialise each block in the backward pass (nn.remat), trading compute
+        for activation memory (see PROTOCOLS 3.10).
+      Others: as ``SinkhornTransformerBlock``.
+    """
+
+    depth: int
+    dim: int
+    heads: int
+    dim_head: int | None = None
+    ff_mult: int = 4
+    attention: str | Callable = "sinkhorn"
+    attention_options: Mapping | tuple = ()
+    remat: bool = False
+
+    @nn.compact
+    def __call__(self, x: jax.Array, *, deterministic: bool) -> jax.Array:
+        """x [L, dim] or [B, L, dim] -> same shape."""
+        args = (self.dim, self.heads, self.dim_head, self.ff_mult, self.attention,
+                self.attention_options)
+        for i in range(self.depth):
+            if self.remat:
+                block = nn.remat(_RematBlock, static_argnums=(2,))(*args, name=f"block_{i}")
+                x = block(x, deterministic)
+            else:
+                x = SinkhornTransformerBlock(*args, name=f"block_{i}")(
+                    x, deterministic=deterministic
+                )
+        return x

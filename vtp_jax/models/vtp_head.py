@@ -1,0 +1,191 @@
+"""The VTP second-stage head (released code and paper readings) and its presets.
+
+References: VTP ``volumetric_transformer_pose.py`` (PROTOCOLS.md 2.1-2.4, 2.6) and the
+paper's method section (vtp_paper.tex, "3D Conv and Residual block", "Sinkhorn Sparse
+Transformer on voxel grids").
+
+As released (``VTPHead()`` defaults, preset "released"): two parallel branches on the
+same input cube X [P, X, Y, Z, J]:
+  * transformer: 1x1x1 embedding (Dense J -> E with bias), flatten to L = X*Y*Z tokens
+    (x slowest, z fastest), + learned position embedding [L, E] (zero init), dropout
+    0.1, ``SinkhornTransformer(depth, E, heads)``, reshape back to [P, X, Y, Z, E];
+  * conv: Conv3d k3 J -> C1 + BN + ReLU -> Conv3d k3 C1 -> C2 + BN + ReLU;
+then concat [conv | transformer] (C2 + E) -> Conv3d k3 -> J + BN + ReLU -> Conv3d k3
+J -> J + BN + ReLU. The output is non-negative and goes to the soft-argmax (beta 100).
+
+Paper readings (PROTOCOLS 2.4), each a constructor switch:
+  * ``convs_before_embedding``: "the aggregated 3D features are passed through 3D
+    convolutions before being flattened into sequential embeddings" - the conv branch
+    output is embedded and fed to the transformer, and its features are concatenated
+    again with the transformer output ("again concatenated ... by a residual design");
+  * ``paper_residual_block``: the conv branch is the method section's residual block of
+    three convolutions: conv3 (J -> C2) + BN + ReLU, conv3 (C2 -> C2) + BN, plus a
+    conv1 (J -> C2) + BN shortcut, summed and ReLU'd (BN as in the commented-out text
+    "all 3D convolutional blocks adopt CNN + BN + ReLU"); C1 is then unused.
+Note the paper writes the flattening as s_{x + h y + h w z} (x fastest); we follow the
+code (x slowest, z fastest), which is what the bucket geometry of PROTOCOLS 2.4 assumes.
+
+Init: PyTorch defaults as in the released code (kaiming_uniform(a=sqrt(5)) ==
+variance_scaling(1/3, "fan_in", "uniform") weights, U(+-1/sqrt(fan_in)) biases) for the
+convs and the embedding; BN scale 1, bias 0; position embedding 0. The transformer's
+own init is that of ``vtp_jax.models.attention.SinkhornTransformer``.
+
+The transformer runs per proposal: ``SinkhornTransformer`` vmaps the attention over the
+P axis with an independent Gumbel key per proposal, so proposals never attend to each
+other; BatchNorm is the only cross-proposal coupling and it is masked.
+
+RNG streams: "dropout" (train only) and "gumbel" (Sinkhorn noise; in train, and in eval
+only with ``stochastic_eval=True``, which is what the released library does).
+"""
+
+import math
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from vtp_jax.models.attention import SinkhornTransformer
+from vtp_jax.models.layers import Conv3DBlock, Res3DBlock, torch_bias_init, torch_kernel_init
+
+
+BRANCHES = ("both", "conv", "transformer")
+# Attention names whose functions take a ``bucket_size`` option.
+_BUCKETED = ("sinkhorn", "local")
+
+
+class VTPHead(nn.Module):
+    """VTP pose head for a batch of P proposal cubes.
+
+    Attributes:
+      num_joints: J.
+      cube_shape: (X, Y, Z) of the proposal cubes (30^3 released, 32^3 paper).
+      embed_dim: E, transformer width.
+      heads: attention heads.
+      depth: transformer layers.
+      bucket_size: tokens per Sinkhorn bucket (120 released, 128 paper); ignored by the
+        dense attentions and by a user callable.
+      conv_widths: (C1, C2) of the conv branch.
+      dropout_rate: dropout on the embedded tokens.
+      branches: "both" | "conv" | "transformer" (single-branch ablations, paper Table).
+      convs_before_embedding: paper reading, see the module docstring.
+      paper_residual_block: paper reading, see the module docstring.
+      attention: name for ``get_attention_fn`` or a callable ``fn(q, k, v, *, key=None,
+        deterministic=False)``.
+      attention_options: extra options of the attention function (e.g. num_iters,
+        temperature, value_fix); ``bucket_size`` is added for bucketed attentions.
+      stochastic_eval: also draw Gumbel noise in eval (released-library behaviour).
+      remat: rematerialise the transformer blocks (memory for compute).
+      bn_axis_name: forwarded to the masked BatchNorms.
+    """
+
+    num_joints: int
+    cube_shape: tuple[int, int, int] = (30, 30, 30)
+    embed_dim: int = 256
+    heads: int = 4
+    depth: int = 1
+    bucket_size: int = 120
+    conv_widths: tuple[int, int] = (128, 256)
+    dropout_rate: float = 0.1
+    branches: str = "both"
+    convs_before_embedding: bool = False
+    paper_residual_block: bool = False
+    attention: str | Callable = "sinkhorn"
+    attention_options: Mapping[str, Any] | None = None
+    stochastic_eval: bool = False
+    remat: bool = False
+    bn_axis_name: str | None = None
+
+    def _attention_options(self) -> dict[str, Any]:
+        options = dict(self.attention_options or {})
+        if isinstance(self.attention, str) and self.attention in _BUCKETED:
+            options.setdefault("bucket_size", self.bucket_size)
+        return options
+
+    def _conv_branch(self, x, valid, train):
+        kw = dict(weight_init="torch", bn_axis_name=self.bn_axis_name)
+        c1, c2 = self.conv_widths
+        if self.paper_residual_block:
+            return Res3DBlock(c2, **kw)(x, valid, train=train)
+        x = Conv3DBlock(c1, 3, **kw)(x, valid, train=train)
+        return Conv3DBlock(c2, 3, **kw)(x, valid, train=train)
+
+    def _transformer_branch(self, x, train):
+        p = x.shape[0]
+        length = math.prod(self.cube_shape)
+        x = nn.Dense(self.embed_dim, kernel_init=torch_kernel_init(),
+                     bias_init=torch_bias_init(x.shape[-1]), name="embedding")(x)
+        tokens = x.reshape(p, length, self.embed_dim)  # [P, L, E], x slowest, z fastest
+        pos = self.param("position_embedding", nn.initializers.zeros,
+                         (length, self.embed_dim), jnp.float32)
+        tokens = tokens + pos[None]  # [P, L, E]
+        tokens = nn.Dropout(self.dropout_rate)(tokens, deterministic=not train)
+        tokens = SinkhornTransformer(
+            depth=self.depth, dim=self.embed_dim, heads=self.heads, attention=self.attention,
+            attention_options=self._attention_options(), remat=self.remat,
+            name="transformer")(tokens, deterministic=not (train or self.stochastic_eval))
+        return tokens.reshape(p, *self.cube_shape, self.embed_dim)  # [P, X, Y, Z, E]
+
+    @nn.compact
+    def __call__(self, cubes: jax.Array, valid: jax.Array, *, train: bool) -> jax.Array:
+        """Joint volumes for each proposal.
+
+        Note: P = proposals, X Y Z = ``cube_shape``, J = joints.
+
+        Args:
+          cubes: [P, X, Y, Z, J] projected heatmap cubes (values in [0, 1]).
+          valid: [P] bool; invalid proposals are excluded from BN statistics and their
+            outputs are zero.
+          train: training mode (batch statistics, dropout, Gumbel noise).
+
+        Returns:
+          [P, X, Y, Z, J] non-negative joint volumes.
+        """
+        expected = (*self.cube_shape, self.num_joints)
+        if cubes.ndim != 5 or tuple(cubes.shape[1:]) != expected:
+            raise ValueError(f"VTPHead (vtp_jax/models/vtp_head.py): cubes must be "
+                             f"[P, {', '.join(map(str, expected))}], got {cubes.shape}")
+        if valid.shape != cubes.shape[:1]:
+            raise ValueError(f"VTPHead (vtp_jax/models/vtp_head.py): valid must be "
+                             f"[{cubes.shape[0]}], got {valid.shape}")
+        if self.branches not in BRANCHES:
+            raise ValueError(f"VTPHead (vtp_jax/models/vtp_head.py): branches must be one of "
+                             f"{BRANCHES}, got {self.branches!r}")
+        features = []
+        if self.branches != "transformer" or self.convs_before_embedding:
+            conv = self._conv_branch(cubes, valid, train)  # [P, X, Y, Z, C2]
+            if self.branches != "transformer":
+                features.append(conv)
+        if self.branches != "conv":
+            source = conv if self.convs_before_embedding else cubes
+            features.append(self._transformer_branch(source, train))  # [P, X, Y, Z, E]
+        x = jnp.concatenate(features, axis=-1)  # [P, X, Y, Z, C2 + E]
+        kw = dict(weight_init="torch", bn_axis_name=self.bn_axis_name)
+        x = Conv3DBlock(self.num_joints, 3, **kw)(x, valid, train=train)
+        x = Conv3DBlock(self.num_joints, 3, **kw)(x, valid, train=train)
+        return jnp.where(valid[:, None, None, None, None], x, 0.0)
+
+
+VTP_HEAD_PRESETS: dict[str, dict[str, Any]] = {
+    # The official code and configs (vtp30_emb256.yaml, Shelf: 4 heads).
+    "released": dict(cube_shape=(30, 30, 30), embed_dim=256, heads=4, depth=1,
+                     bucket_size=120, conv_widths=(128, 256)),
+    # The paper's text: 32^3 grid, bin 128, 2 heads, "3D Conv extract 256 channels",
+    # convolutions (as the residual block) before the embedding.
+    "paper": dict(cube_shape=(32, 32, 32), embed_dim=256, heads=2, depth=1, bucket_size=128,
+                  conv_widths=(256, 256), convs_before_embedding=True,
+                  paper_residual_block=True),
+    "cpu-small": dict(cube_shape=(16, 16, 16), embed_dim=64, heads=2, depth=2, bucket_size=64,
+                      conv_widths=(32, 64)),
+    "cpu-tiny": dict(cube_shape=(8, 8, 8), embed_dim=32, heads=2, depth=1, bucket_size=32,
+                     conv_widths=(16, 32)),
+}
+
+
+def vtp_head_preset(name: str, num_joints: int, **overrides) -> VTPHead:
+    """A ``VTPHead`` from ``VTP_HEAD_PRESETS[name]`` with keyword overrides."""
+    if name not in VTP_HEAD_PRESETS:
+        raise ValueError(f"vtp_head_preset (vtp_jax/models/vtp_head.py): unknown preset "
+                         f"{name!r}; expected one of {sorted(VTP_HEAD_PRESETS)}")
+    return VTPHead(num_joints=num_joints, **{**VTP_HEAD_PRESETS[name], **overrides})
