@@ -1,0 +1,122 @@
+"""Shared timing helpers of the benchmarks: medians, run-by-run alternation, RSS, matmul peak.
+
+Every timed callable must block until its result is ready (``jax.block_until_ready`` for
+JAX; PyTorch CPU ops are synchronous). Times are wall-clock seconds (``perf_counter``).
+"""
+
+import os
+import resource
+import statistics
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+
+MATMUL_N = 4096  # float32 N x N x N matmul used as this CPU's reachable peak FLOP/s
+
+
+def median(values: Sequence[float]) -> float:
+    """Median of a non-empty sequence (NaN for an empty one)."""
+    return statistics.median(values) if values else float("nan")
+
+
+def time_once(fn: Callable[[], object]) -> float:
+    """Seconds of one call of ``fn`` (which must block until its work is done)."""
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
+
+
+def time_runs(fn: Callable[[], object], *, runs: int, warmup: int) -> list[float]:
+    """``warmup`` untimed calls, then the times of ``runs`` calls."""
+    for _ in range(warmup):
+        fn()
+    return [time_once(fn) for _ in range(runs)]
+
+
+def alternate(fns: Mapping[str, Callable[[], object]], *, runs: int,
+              warmup: int) -> dict[str, list[float]]:
+    """Times several callables run by run (a, b, a, b, ...) so load drifts hit all alike.
+
+    Args:
+      fns: {name: blocking callable}.
+      runs: timed rounds; round i runs every callable once, in the given order.
+      warmup: untimed rounds first.
+
+    Returns:
+      {name: [runs] seconds}; entry i of every list comes from round i (a pair).
+    """
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    times = {name: [] for name in fns}
+    for _ in range(runs):
+        for name, fn in fns.items():
+            times[name].append(time_once(fn))
+    return times
+
+
+def pair_ratios(slow: Sequence[float], fast: Sequence[float]) -> list[float]:
+    """Per-round ratios ``slow[i] / fast[i]`` (a speed-up of ``fast`` over ``slow``)."""
+    if len(slow) != len(fast):
+        raise ValueError(f"pair_ratios (benchmarks/_timing.py): need equal run counts, got "
+                         f"{len(slow)} and {len(fast)}")
+    return [s / f for s, f in zip(slow, fast)]
+
+
+def rss_mb() -> float:
+    """Current resident set size of this process (MiB), from /proc (NaN where absent)."""
+    try:
+        with open(f"/proc/{os.getpid()}/statm") as f:
+            pages = int(f.read().split()[1])
+        return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError, IndexError):
+        return float("nan")
+
+
+def peak_rss_mb() -> float:
+    """Peak resident set size of this process so far (MiB)."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 2**10  # bytes vs KiB
+
+
+def jax_matmul_flops(*, runs: int = 3, n: int = MATMUL_N) -> float:
+    """Achieved float32 FLOP/s of a jitted n^3 JAX matmul (median of ``runs``)."""
+    import jax
+    import jax.numpy as jnp
+
+    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
+    b = jax.random.normal(jax.random.key(1), (n, n), jnp.float32)
+    mm = jax.jit(jnp.matmul)
+    fn = lambda: jax.block_until_ready(mm(a, b))  # noqa: E731
+    return 2.0 * n**3 / median(time_runs(fn, runs=runs, warmup=1))
+
+
+def torch_matmul_flops(*, runs: int = 3, n: int = MATMUL_N) -> float:
+    """Achieved float32 FLOP/s of an n^3 ``torch.mm`` under the current thread setting."""
+    import torch
+
+    gen = torch.Generator().manual_seed(0)
+    a = torch.randn(n, n, generator=gen)
+    b = torch.randn(n, n, generator=gen)
+    fn = lambda: torch.mm(a, b)  # noqa: E731
+    return 2.0 * n**3 / median(time_runs(fn, runs=runs, warmup=1))
+
+
+def load_average() -> str:
+    """The 1/5/15-minute load averages, as ``uptime`` prints them."""
+    try:
+        return "%.2f %.2f %.2f" % os.getloadavg()
+    except OSError:
+        return "n/a"
+
+
+def print_table(rows: Sequence[Mapping[str, object]], columns: Sequence[str]) -> None:
+    """Prints ``rows`` as a markdown table of ``columns`` (floats with 4 significant digits)."""
+    def fmt(v):
+        if isinstance(v, float):
+            return f"{v:.4g}"
+        return "" if v is None else str(v)
+    print("| " + " | ".join(columns) + " |")
+    print("|" + "|".join("---" for _ in columns) + "|")
+    for row in rows:
+        print("| " + " | ".join(fmt(row.get(c)) for c in columns) + " |")

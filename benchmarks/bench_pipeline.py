@@ -1,0 +1,229 @@
+"""Whole-frame inference (one Shelf frame, 5 views), JAX VTPNet vs the eager PyTorch reference.
+
+Usage:
+  .venv/bin/python benchmarks/bench_pipeline.py --json benchmarks/out/pipeline.json
+  .venv/bin/python benchmarks/bench_pipeline.py --big   # adds the `paper` head (32^3 cubes)
+
+One frame = aggregation of the 5 Shelf views' heatmaps [5, 17, 152, 200] (input 800x608)
+onto the CPN grid (80x80x20 over 8x8x2 m), the CPN V2V (default widths), 3x3x3 NMS +
+top-10, aggregation of 10 proposal cubes (2 m, the head preset's cube shape) and the
+heads + soft-argmax. All 10 slots are processed (the worst case; the heatmaps are random
+and the weights untrained, so the proposal scores mean nothing).
+
+JAX: ``vtp_jax.models.detector.VTPNet`` jitted in eval mode (``frame``), and each stage
+jitted on its own to give its share. PyTorch (``--framework both|torch``): the reference
+structure of ``torch_reference.TorchFramePipeline``, eager, 2 threads, proposals one at a
+time; stage shares from timers inside it. With both, the frameworks alternate run by
+run and ``speedup`` is the median per-run ratio of frame times torch / jax.
+"""
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import _timing  # noqa: E402
+
+from vtp_jax.data.calibration import load_calibration  # noqa: E402
+from vtp_jax.geometry.cameras import stack_cameras  # noqa: E402
+from vtp_jax.geometry.projection import aggregate_views  # noqa: E402
+from vtp_jax.geometry.voxels import VoxelGrid  # noqa: E402
+from vtp_jax.models.detector import VTPNet  # noqa: E402
+from vtp_jax.models.v2v import V2VNet  # noqa: E402
+from vtp_jax.models.vtp_head import VTP_HEAD_PRESETS, vtp_head_preset  # noqa: E402
+from vtp_jax.ops.nms3d import nms_topk  # noqa: E402
+from vtp_jax.ops.soft_argmax import soft_argmax  # noqa: E402
+
+
+DATA_DIR = pathlib.Path(os.environ.get(
+    "VTP_DATA_DIR", pathlib.Path(__file__).resolve().parents[2] / "shared" / "data"))
+CALIBRATION = "calibration/calibration_shelf.json"
+NUM_JOINTS = 17
+INPUT_WH = (800, 608)  # px, Shelf network input
+HEATMAP_SHAPE = (5, NUM_JOINTS, 152, 200)  # [V, J, H, W]
+CAPTURE = dict(center_mm=(450.0, -320.0, 800.0), size_mm=(8000.0, 8000.0, 2000.0),
+               shape=(80, 80, 20))
+CUBE_SIZE_MM = (2000.0, 2000.0, 2000.0)
+MAX_PROPOSALS = 10
+THRESHOLD = 0.1
+STAGES = ("aggregate_cpn", "cpn", "nms", "aggregate_cubes", "heads")
+TARGET_SPEEDUP = 2.0  # issue 7: whole frame >= 2x the reference frames/s
+
+
+def _jax_frame(preset, heatmaps_np, cameras, runs, warmup):
+    """Builds the jitted frame and stage functions; returns (info, frame_fn, stage_fns)."""
+    capture = VoxelGrid(CAPTURE["center_mm"], CAPTURE["size_mm"], CAPTURE["shape"])
+    head = vtp_head_preset(preset, NUM_JOINTS)
+    cube = VoxelGrid(CAPTURE["center_mm"], CUBE_SIZE_MM, tuple(head.cube_shape))
+    net = VTPNet(head=head, capture_grid=capture, cube_grid=cube, input_wh=INPUT_WH,
+                 max_proposals=MAX_PROPOSALS, threshold=THRESHOLD)
+    heatmaps = jnp.asarray(heatmaps_np)
+    variables = jax.jit(lambda k: net.init(k, heatmaps, cameras, train=False))(
+        jax.random.key(0))
+    info = {"params": sum(x.size for x in jax.tree_util.tree_leaves(variables["params"]))}
+
+    start = time.perf_counter()
+    frame = jax.jit(lambda v, hm, cams: net.apply(v, hm, cams, train=False)).lower(
+        variables, heatmaps, cameras).compile()
+    info["compile_frame_s"] = time.perf_counter() - start
+    frame_fn = lambda: jax.block_until_ready(frame(variables, heatmaps, cameras))  # noqa: E731
+    info["first_frame_s"] = _timing.time_once(frame_fn)
+
+    # Stages, each jitted on its own, fed with the previous stage's real outputs.
+    v2v = V2VNet(1)
+    v2v_vars = jax.jit(lambda k: v2v.init(k, jnp.zeros((1, *capture.shape, NUM_JOINTS)),
+                                          train=False))(jax.random.key(1))
+    head_vars = jax.jit(lambda k: head.init(
+        k, jnp.zeros((MAX_PROPOSALS, *cube.shape, NUM_JOINTS)),
+        jnp.ones(MAX_PROPOSALS, bool), train=False))(jax.random.key(2))
+    agg_cpn = jax.jit(lambda hm, cams: aggregate_views(hm, cams, capture, input_wh=INPUT_WH))
+    cpn = jax.jit(lambda v, vol: v2v.apply(v, vol.transpose(1, 2, 3, 0)[None],
+                                           train=False)[0, ..., 0])
+    nms = jax.jit(lambda root: nms_topk(root, capture, k=MAX_PROPOSALS, threshold=THRESHOLD))
+    agg_cubes = jax.jit(lambda hm, cams, centers: jax.vmap(
+        lambda c: aggregate_views(hm, cams, cube, input_wh=INPUT_WH, center_mm=c))(centers))
+
+    def heads_fn(v, cubes, centers):  # cubes [K, J, X, Y, Z]
+        vol = head.apply(v, cubes.transpose(0, 2, 3, 4, 1), jnp.ones(MAX_PROPOSALS, bool),
+                         train=False)  # [K, X, Y, Z, J]
+        return jax.vmap(lambda x, c: soft_argmax(x.transpose(3, 0, 1, 2), cube, center_mm=c))(
+            vol, centers)  # [K, J, 3]
+    heads = jax.jit(heads_fn)
+
+    volume = agg_cpn(heatmaps, cameras)
+    root = cpn(v2v_vars, volume)
+    centers = nms(root)[0]
+    cubes = agg_cubes(heatmaps, cameras, centers)
+    block = jax.block_until_ready
+    stage_fns = {
+        "aggregate_cpn": lambda: block(agg_cpn(heatmaps, cameras)),
+        "cpn": lambda: block(cpn(v2v_vars, volume)),
+        "nms": lambda: block(nms(root)),
+        "aggregate_cubes": lambda: block(agg_cubes(heatmaps, cameras, centers)),
+        "heads": lambda: block(heads(head_vars, cubes, centers)),
+    }
+    stages = {name: _timing.median(_timing.time_runs(fn, runs=runs, warmup=max(warmup, 1)))
+              for name, fn in stage_fns.items()}
+    info["stages_s"] = stages
+    total = sum(stages.values())
+    info["stage_shares"] = {name: t / total for name, t in stages.items()}
+    return info, frame_fn
+
+
+def _torch_frame(preset, heatmaps_np, cameras):
+    import torch
+
+    import torch_reference as tr
+
+    torch.manual_seed(0)
+    head = tr.torch_head_preset(preset, NUM_JOINTS)
+    pipe = tr.TorchFramePipeline(
+        head, tr.cameras_to_torch(cameras), num_joints=NUM_JOINTS,
+        capture_center=CAPTURE["center_mm"], capture_size=CAPTURE["size_mm"],
+        capture_shape=CAPTURE["shape"], cube_shape=VTP_HEAD_PRESETS[preset]["cube_shape"],
+        cube_size=CUBE_SIZE_MM, input_wh=INPUT_WH, max_proposals=MAX_PROPOSALS).eval()
+    heatmaps = torch.from_numpy(heatmaps_np)
+    stage_times = {}
+
+    def frame_fn():
+        with torch.inference_mode():
+            return pipe(heatmaps, stage_times)
+
+    info = {"params": tr.count_params(pipe), "threads": torch.get_num_threads(),
+            "first_frame_s": _timing.time_once(frame_fn)}
+    stage_times.clear()
+    return info, frame_fn, stage_times
+
+
+def bench_preset(preset, args, heatmaps, cameras):
+    frameworks = ["jax", "torch"] if args.framework == "both" else [args.framework]
+    result = {"preset": preset, "cube_shape": VTP_HEAD_PRESETS[preset]["cube_shape"]}
+    fns = {}
+    torch_stages = None
+    if "jax" in frameworks:
+        result["jax"], fns["jax"] = _jax_frame(preset, heatmaps, cameras, args.runs,
+                                               args.warmup)
+    if "torch" in frameworks:
+        result["torch"], fns["torch"], torch_stages = _torch_frame(preset, heatmaps, cameras)
+    if len(frameworks) == 2 and result["jax"]["params"] != result["torch"]["params"]:
+        raise SystemExit(f"bench_pipeline: parameter counts differ for {preset}: jax "
+                         f"{result['jax']['params']} vs torch {result['torch']['params']}")
+    for _ in range(args.warmup):
+        for fn in fns.values():
+            fn()
+    if torch_stages is not None:
+        torch_stages.clear()  # only the timed runs below count
+    times = _timing.alternate(fns, runs=args.runs, warmup=0)
+    for fw in frameworks:
+        t = _timing.median(times[fw])
+        result[fw].update(frame_s=t, frames_per_s=1.0 / t, frame_runs_s=times[fw])
+    if torch_stages is not None:
+        stages = {name: torch_stages.get(name, 0.0) / args.runs for name in STAGES}
+        total = sum(stages.values())
+        result["torch"]["stages_s"] = stages
+        result["torch"]["stage_shares"] = {n: s / total for n, s in stages.items()}
+    if len(frameworks) == 2:
+        ratios = _timing.pair_ratios(times["torch"], times["jax"])
+        result["speedup"], result["speedup_runs"] = _timing.median(ratios), ratios
+    return result
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--preset", nargs="+", default=["cpu-small"],
+                        choices=sorted(VTP_HEAD_PRESETS))
+    parser.add_argument("--big", action="store_true", help="also the `paper` preset")
+    parser.add_argument("--framework", choices=("jax", "torch", "both"), default="both")
+    parser.add_argument("--runs", type=int, default=5)
+    parser.add_argument("--warmup", type=int, default=1)
+    parser.add_argument("--torch-threads", type=int, default=2)
+    parser.add_argument("--json", type=pathlib.Path, default=None)
+    args = parser.parse_args()
+    presets = list(args.preset) + (["paper"] if args.big and "paper" not in args.preset else [])
+    if args.framework != "jax":
+        import torch
+
+        torch.set_num_threads(args.torch_threads)
+    cameras = stack_cameras(list(load_calibration(DATA_DIR / CALIBRATION).values()))
+    rng = np.random.default_rng(0)
+    heatmaps = rng.uniform(size=HEATMAP_SHAPE).astype(np.float32)  # [V, J, H, W]
+    load_before = _timing.load_average()
+    results = [bench_preset(p, args, heatmaps, cameras) for p in presets]
+
+    rows = []
+    for r in results:
+        row = {"preset": r["preset"], "speedup": r.get("speedup"), "target": TARGET_SPEEDUP}
+        for fw in ("jax", "torch"):
+            if fw in r:
+                row[f"{fw} frame ms"] = 1e3 * r[fw]["frame_s"]
+                row[f"{fw} fps"] = r[fw]["frames_per_s"]
+                for stage, share in r[fw].get("stage_shares", {}).items():
+                    row[f"{fw} {stage} %"] = 100 * share
+        row["jax compile s"] = r.get("jax", {}).get("compile_frame_s")
+        rows.append(row)
+    columns = ["preset", "jax frame ms", "jax fps", "torch frame ms", "torch fps", "speedup",
+               "target", "jax compile s"]
+    _timing.print_table(rows, columns)
+    share_cols = ["preset"] + [f"{fw} {s} %" for fw in ("jax", "torch") for s in STAGES]
+    _timing.print_table(rows, [c for c in share_cols if c == "preset" or any(c in r for r in rows)])
+    print(f"peak RSS {_timing.peak_rss_mb():.0f} MiB; load average before {load_before}, "
+          f"after {_timing.load_average()}")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({
+            "jax": jax.__version__, "device": str(jax.devices()[0]),
+            "load_average_before": load_before, "load_average_after": _timing.load_average(),
+            "rss_peak_mb": _timing.peak_rss_mb(), "runs": args.runs, "results": results},
+            indent=2))
+        print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
