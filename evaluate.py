@@ -4,6 +4,10 @@
   python evaluate.py --checkpoint pretrained/shelf --dataset shelf \
       --data-dir ../shared/data/voxelpose_fixtures/shelf --out shelf.json
   python evaluate.py --checkpoint DIR --dataset shelf --data-dir DIR --pred-2d other.pkl
+  python evaluate.py --checkpoint pretrained/campus --dataset campus_projected \
+      --data-dir ../shared/data/campus_seq1 \
+      --calibration ../shared/data/calibration/calibration_campus.json --noise
+  python evaluate.py --checkpoint DIR --dataset shelf --data-dir DIR --viz figures/
 
 --checkpoint is a run directory of train.py (or a shipped model folder); its
 config.json is used unless --config is given. Evaluation is deterministic (no
@@ -20,13 +24,18 @@ from ml_collections import config_flags
 FLAGS = flags.FLAGS
 config_flags.DEFINE_config_file("config", None, "Config file; default: the checkpoint's.")
 flags.DEFINE_string("checkpoint", None, "Run directory holding checkpoints/ and config.json.")
-flags.DEFINE_enum("dataset", None, ["synthetic", "shelf", "campus"], "What to evaluate on "
-                  "(default: config.eval.dataset).")
-flags.DEFINE_string("data_dir", None, "Folder in the VoxelPose release layout.")
+flags.DEFINE_enum("dataset", None, ["synthetic", "shelf", "campus", "campus_projected",
+                                    "panoptic"], "What to evaluate on (default: "
+                  "config.eval.dataset).")
+flags.DEFINE_string("data_dir", None, "Release folder (shelf/campus), campus_seq1 folder, or "
+                    "Panoptic sequence folder(s).")
 flags.DEFINE_string("pred_2d", None, "2D detection file replacing the folder's pickle.")
 flags.DEFINE_string("calibration", None, "Calibration file replacing the folder's.")
-flags.DEFINE_bool("use_gt_roots", False, "Use ground-truth roots as proposals.")
+flags.DEFINE_bool("use_gt_roots", False, "Use ground-truth roots as proposals (shelf/campus).")
+flags.DEFINE_bool("noise", False, "campus_projected: add the config's detector-like noise.")
 flags.DEFINE_string("out", None, "Write the results JSON here.")
+flags.DEFINE_string("viz", None, "shelf/campus/campus_projected: write the scene (GT dashed), "
+                    "overlay and CPN-volume figures of the first 3 frames to this folder.")
 flags.mark_flags_as_required(["checkpoint"])
 
 
@@ -49,30 +58,49 @@ def main(argv):
     except checkpointing.CheckpointError as e:
         sys.exit(f"evaluate.py: {e}")
     dataset = FLAGS.dataset or config.eval.dataset
-    if dataset == "synthetic":
-        cameras, _ = experiment.build_cameras(config)
-        val = evaluation.SyntheticValidation(config, cameras, experiment.build_pose_bank(config))
-        result = val.evaluate_variables(experiment.build_model(config, batch_axis=False),
-                                        variables)
-        result["input_2d"] = "synthetic scenes (held-out seed), projected GT + noise" \
-            if config.data.noise.enabled else "synthetic scenes (held-out seed), projected GT"
-        keys = ["frames", "ap_25", "ap_50", "ap_100", "ap_150", "mpjpe_500_mm", "recall_500",
-                "pcp_pooled"]
-    else:
-        data_dir = FLAGS.data_dir or config.eval.data_dir
-        if not data_dir:
-            sys.exit(f"evaluate.py: --data-dir is required for --dataset {dataset}")
-        result = evaluation.evaluate_release(
-            config, variables, data_dir=data_dir, dataset=dataset, pred_2d=FLAGS.pred_2d,
-            calibration=FLAGS.calibration or config.eval.calibration or None,
-            use_gt_roots=FLAGS.use_gt_roots)
-        keys = ["pcp_average", "mpjpe_mm", "recall_500"]
+    noise = experiment.build_noise(config, force=True) if FLAGS.noise else None
+    kwargs = dict(data_dir=FLAGS.data_dir or config.eval.data_dir, pred_2d=FLAGS.pred_2d,
+                  calibration=FLAGS.calibration or config.eval.calibration or None,
+                  use_gt_roots=FLAGS.use_gt_roots, noise=noise)
+    try:
+        if FLAGS.viz:
+            result = _evaluate_with_figures(config, variables, dataset, FLAGS.viz, **kwargs)
+        else:
+            result = evaluation.run(config, variables, dataset, **kwargs)
+    except (ValueError, FileNotFoundError) as e:
+        sys.exit(f"evaluate.py: {e}")
     result.update(checkpoint=str(ckpt), checkpoint_step=step, config=config.to_dict())
-    print(evaluation.format_table(f"{dataset} evaluation, step {step}",
+    keys = evaluation.SUMMARY_KEYS[dataset]
+    print(evaluation.format_table(f"{dataset} evaluation, step {step} ({result['input_2d']})",
                                   {k: result[k] for k in keys}))
     if FLAGS.out:
         pathlib.Path(FLAGS.out).write_text(json.dumps(result, indent=2, default=str))
         print(f"wrote {FLAGS.out}")
+
+
+def _evaluate_with_figures(config, variables, dataset, viz_dir, *, data_dir, pred_2d,
+                           calibration, use_gt_roots, noise):
+    """``evaluation.run`` for shelf/campus/campus_projected, plus the --viz figures."""
+    from vtp_jax import evaluation
+    from vtp_jax.predict import write_eval_figures
+
+    if dataset not in ("shelf", "campus", "campus_projected"):
+        raise ValueError(f"--viz: supported for shelf, campus and campus_projected, not {dataset}")
+    if not data_dir or (dataset == "campus_projected" and not calibration):  # its error
+        return evaluation.run(config, variables, dataset, data_dir=data_dir, pred_2d=pred_2d,
+                              calibration=calibration, use_gt_roots=use_gt_roots, noise=noise)
+    if dataset == "campus_projected":
+        result, predictions = evaluation.evaluate_campus_projected(
+            config, variables, seq_dir=data_dir, calibration=calibration, noise=noise,
+            return_predictions=True)
+    else:
+        result, predictions = evaluation.evaluate_release(
+            config, variables, data_dir=pathlib.Path(data_dir), dataset=dataset,
+            pred_2d=pred_2d, calibration=calibration, use_gt_roots=use_gt_roots,
+            return_predictions=True)
+    paths = write_eval_figures(viz_dir, predictions, num_frames=3)
+    print(f"wrote {len(paths)} figures to {viz_dir}")
+    return result
 
 
 if __name__ == "__main__":

@@ -119,13 +119,15 @@ def release_frames(dataset: str, num_gt_frames: int, frames=None) -> list[int]:
 
 
 def evaluate_release(config, variables, *, data_dir, dataset, pred_2d=None, calibration=None,
-                     frames=None, use_gt_roots=False) -> dict:
+                     frames=None, use_gt_roots=False, return_predictions=False):
     """Shelf / Campus PCP3D on a VoxelPose release folder with real 2D detections.
 
     Heatmaps are rendered from the detections (amplitude = score for Shelf, 1 for
     Campus; PROTOCOLS.md 1.7); predictions are converted COCO-17 -> 14 joints with the
     dataset's head rule and scored per actor (5.1). ``config.eval.use_all_slots``
     selects the released-VTP protocol (all 10 slots) or VoxelPose's (valid only).
+
+    With ``return_predictions`` returns ``(result, predictions)``, see ``_predictions``.
     """
     from vtp_jax.data.shelf_campus import ReleaseDir
     from vtp_jax.geometry.cameras import stack_cameras
@@ -156,7 +158,21 @@ def evaluate_release(config, variables, *, data_dir, dataset, pred_2d=None, cali
                   input_2d="real detections (" + str(release.path("detections").name) + ")",
                   data_files=release_files_info({k: release.path(k) for k in
                                                  ("actors_gt", "calibration", "detections")}))
+    if return_predictions:
+        return result, _predictions(config, out, frame_ids, cam_dict, gt_joints, gt_present)
     return result
+
+
+def _predictions(config, out, frame_ids, cameras, gt_joints, gt_present) -> dict:
+    """Per-frame predictions for figures: ``frames`` [F], ``cameras`` {name: Camera},
+    ``grid`` (capture VoxelGrid), ``joints_mm`` [F, K, 17, 3], ``valid`` [F, K], ``scores``
+    [F, K], ``root_volume`` [F, X, Y, Z] or None, ``gt_joints_mm`` [F, A, 14, 3] and
+    ``gt_present`` [F, A]."""
+    return {"frames": list(frame_ids), "cameras": cameras,
+            "grid": experiment.build_grids(config)[0], "joints_mm": out["joints_mm"],
+            "valid": out["valid"].astype(bool), "scores": out["scores"],
+            "root_volume": out.get("root_volume"), "gt_joints_mm": np.asarray(gt_joints),
+            "gt_present": np.asarray(gt_present, bool)}
 
 
 def _jsonable(tree):
@@ -171,3 +187,177 @@ def _jsonable(tree):
     if isinstance(tree, (np.integer,)):
         return int(tree)
     return tree
+
+
+def render_projected_gt(rng, joints_mm, vis, cameras, input_wh, heatmap_wh, noise=None, bank=None):
+    """[V, J, H, W] heatmaps of GT people projected into every view (amplitude 1, no
+    amplitude augmentation, no dropout), optionally with ``DetectorNoise`` (then the
+    input must be labelled "projected GT + noise")."""
+    from vtp_jax.data import synthetic
+
+    config = synthetic.SceneConfig("projected_gt", (1, 1), (0.0, 1.0), (0.0, 1.0),
+                                   amplitude_variant=None, person_dropout=0.0)
+    return synthetic.render_views(rng, joints_mm, vis, cameras, config, input_wh, heatmap_wh,
+                                  noise, bank)
+
+
+def evaluate_panoptic(config, variables, *, seq_dirs, max_frames=None) -> dict:
+    """CMU Panoptic AP_K / MPJPE (PROTOCOLS.md 5.4) with ground-truth 2D input.
+
+    Heatmaps are rendered from the GT joints projected into the five default HD
+    cameras (amplitude 1, no noise): a protocol check of the 3D stages, not the
+    paper's setting (which uses a 2D backbone on the images). Proposals are GT roots
+    when ``config.model.use_gt_roots`` (the released VTP Panoptic config).
+    """
+    from vtp_jax.data.panoptic import read_sequence
+    from vtp_jax.geometry.cameras import stack_cameras
+
+    p_max, j = int(config.data.max_people), int(config.data.num_joints)
+    acc = panoptic_ap.PanopticAPAccumulator()
+    files, frames = {}, 0
+    model = experiment.build_model(config, batch_axis=False)
+    for seq_dir in seq_dirs:
+        seq = read_sequence(seq_dir)
+        cameras = stack_cameras(list(seq.cameras().values()))
+        predict = experiment.make_predict_fn(model, cameras)
+        rng = np.random.default_rng(0)
+        heatmaps, gts = [], []
+        for k, frame in enumerate(seq):
+            if max_frames is not None and k >= max_frames:
+                break
+            if frame.joints_mm.shape[0] == 0:
+                continue  # frames with no bodies are skipped (5.4)
+            if frame.joints_mm.shape[1] != j:
+                raise ValueError(f"{frame.path}: {frame.joints_mm.shape[1]} joints, config "
+                                 f"expects {j} (config.data.num_joints)")
+            heatmaps.append(render_projected_gt(rng, frame.joints_mm, frame.vis, cameras,
+                                                tuple(config.data.input_wh),
+                                                tuple(config.data.heatmap_wh)))
+            gts.append(frame)
+            files[str(frame.path)] = None
+        roots = np.zeros((len(gts), p_max, 3), np.float32)
+        valid = np.zeros((len(gts), p_max), bool)
+        for f, frame in enumerate(gts):
+            n = min(p_max, frame.joints_mm.shape[0])
+            roots[f, :n] = frame.joints_mm[:n, 2]  # Panoptic root: joint 2 (bodycenter)
+            valid[f, :n] = True
+        out = predict_batches(predict, variables, np.stack(heatmaps),
+                              int(config.eval.batch_size), roots, valid)
+        for f, frame in enumerate(gts):
+            acc.add(out["joints_mm"][f], out["valid"][f].astype(bool), out["scores"][f],
+                    frame.joints_mm, frame.vis.astype(bool))
+        frames += len(gts)
+    result = _jsonable(acc.result())
+    result.update(dataset="panoptic", frames=frames, deterministic=True,
+                  use_gt_roots=bool(config.model.use_gt_roots),
+                  input_2d="projected GT (no noise)", sequences=[str(s) for s in seq_dirs],
+                  data_files={"num_body_files": len(files)})
+    return result
+
+
+def evaluate_campus_projected(config, variables, *, seq_dir, calibration, frames=None,
+                              noise=None, seed=0, return_predictions=False):
+    """Campus PCP3D on the full test frames of ``campus_seq1`` with heatmaps rendered
+    from the GT 3D poses projected through ``calibration_campus.json``, plus optional
+    detector-like ``noise``: labelled "projected GT + noise", not comparable with the
+    paper's real-detection numbers. With ``return_predictions`` returns ``(result,
+    predictions)``, see ``_predictions``."""
+    from vtp_jax.data.calibration import load_calibration
+    from vtp_jax.data.campus_json import read_campus_3d
+    from vtp_jax.data.shelf_campus import TEST_FRAMES
+    from vtp_jax.geometry.cameras import stack_cameras
+
+    seq_dir = pathlib.Path(seq_dir)
+    joints14, present, _ = read_campus_3d(seq_dir / "annotation_3d.json")
+    cam_dict = load_calibration(calibration, image_wh=(360, 288))
+    cameras = stack_cameras(list(cam_dict.values()))
+    frame_ids = [f for f in (frames or TEST_FRAMES["campus"]) if f < joints14.shape[0]]
+    rng = np.random.default_rng(seed)
+    coco = _joints14_to_coco17(joints14)  # [F, A, 17, 3] for rendering only
+    heatmaps = []
+    for f in frame_ids:
+        people = np.flatnonzero(present[f])
+        heatmaps.append(render_projected_gt(
+            rng, coco[f, people], np.ones((len(people), 17), bool), cameras,
+            tuple(config.data.input_wh), tuple(config.data.heatmap_wh), noise))
+    model = experiment.build_model(config, batch_axis=False)
+    predict = experiment.make_predict_fn(model, cameras)
+    out = predict_batches(predict, variables, np.stack(heatmaps), int(config.eval.batch_size))
+    pred14 = coco17_to_joints14(out["joints_mm"], "campus")
+    result = _jsonable(pcp.pcp_metrics(pred14, out["valid"].astype(bool), joints14[frame_ids],
+                                       present[frame_ids],
+                                       use_all_slots=bool(config.eval.use_all_slots)))
+    result.update(dataset="campus", frames=len(frame_ids), deterministic=True,
+                  input_2d="projected GT + noise" if noise is not None else "projected GT",
+                  noise=None if noise is None else vars(noise),
+                  data_files=release_files_info({"annotation_3d": seq_dir / "annotation_3d.json",
+                                                 "calibration": calibration}))
+    if return_predictions:
+        return result, _predictions(config, out, frame_ids, cam_dict, joints14[frame_ids],
+                                    present[frame_ids])
+    return result
+
+
+def _joints14_to_coco17(joints14: np.ndarray) -> np.ndarray:
+    """Approximate COCO-17 from the 14-joint GT, only to render input heatmaps: the body
+    joints map one to one; nose, eyes and ears are placed on the head segment (between
+    bottom-head and top-head), since the 14-joint GT has no face keypoints."""
+    from vtp_jax.metrics.joints14 import COCO17_TO_JOINTS14
+
+    out = np.zeros(joints14.shape[:-2] + (17, 3), np.float32)
+    for j14, c17 in enumerate(COCO17_TO_JOINTS14):
+        out[..., c17, :] = joints14[..., j14, :]
+    neck, top = joints14[..., 12, :], joints14[..., 13, :]
+    head = neck + 0.5 * (top - neck)
+    for c17 in range(5):
+        out[..., c17, :] = head
+    return out
+
+
+DATASETS = ("synthetic", "shelf", "campus", "campus_projected", "panoptic")
+SUMMARY_KEYS = {
+    "synthetic": ("frames", "ap_25", "ap_50", "ap_100", "ap_150", "mpjpe_500_mm", "recall_500",
+                  "pcp_pooled"),
+    "shelf": ("pcp_average", "mpjpe_mm", "recall_500"),
+    "campus": ("pcp_average", "mpjpe_mm", "recall_500"),
+    "campus_projected": ("frames", "pcp_average", "mpjpe_mm", "recall_500"),
+    "panoptic": ("frames", "ap_25", "ap_50", "ap_100", "ap_150", "mpjpe_500_mm", "recall_500"),
+}
+
+
+def run(config, variables, dataset: str, *, data_dir=None, pred_2d=None, calibration=None,
+        use_gt_roots=False, noise=None) -> dict:
+    """Evaluates ``variables`` on ``dataset`` (one of ``DATASETS``); returns every number.
+
+    ``data_dir``: the VoxelPose release folder (shelf, campus), the ``campus_seq1``
+    folder (campus_projected) or a Panoptic sequence folder / a folder of them.
+    """
+    if dataset not in DATASETS:
+        raise ValueError(f"evaluation.run: dataset {dataset!r}; expected one of {DATASETS}")
+    if dataset == "synthetic":
+        cameras, _ = experiment.build_cameras(config)
+        val = SyntheticValidation(config, cameras, experiment.build_pose_bank(config))
+        result = val.evaluate_variables(experiment.build_model(config, batch_axis=False),
+                                        variables)
+        result["input_2d"] = "synthetic scenes (held-out seed), projected GT" + (
+            " + noise" if config.data.noise.enabled else "")
+        return result
+    if not data_dir:
+        raise ValueError(f"evaluation.run: dataset {dataset!r} needs a data folder (--data-dir)")
+    data_dir = pathlib.Path(data_dir)
+    if dataset in ("shelf", "campus"):
+        return evaluate_release(config, variables, data_dir=data_dir, dataset=dataset,
+                                pred_2d=pred_2d, calibration=calibration,
+                                use_gt_roots=use_gt_roots)
+    if dataset == "campus_projected":
+        if calibration is None:
+            raise ValueError("evaluation.run: campus_projected needs calibration_campus.json "
+                             "(--calibration)")
+        return evaluate_campus_projected(config, variables, seq_dir=data_dir,
+                                         calibration=calibration, noise=noise)
+    seq_dirs = [data_dir] if any(data_dir.glob("calibration_*.json")) else sorted(
+        p for p in data_dir.iterdir() if any(p.glob("calibration_*.json")))
+    if not seq_dirs:
+        raise ValueError(f"{data_dir}: no Panoptic sequence folder (calibration_<seq>.json "
+                         f"+ hdPose3d_stage1_coco19/) found")
+    return evaluate_panoptic(config, variables, seq_dirs=seq_dirs)

@@ -106,9 +106,10 @@ def build_model(config, *, batch_axis: bool = True):
     return get_model(m.name, **kwargs)
 
 
-def build_noise(config) -> DetectorNoise | None:
+def build_noise(config, *, force: bool = False) -> DetectorNoise | None:
+    """The configured detector noise (None when disabled, unless ``force``)."""
     n = config.data.noise
-    if not n.enabled:
+    if not (n.enabled or force):
         return None
     return DetectorNoise(jitter_std_px=n.jitter_std_px, missed_joint_prob=n.missed_joint_prob,
                          limb_swap_prob=n.limb_swap_prob,
@@ -206,8 +207,9 @@ HEAD_PROPOSALS = ("cpn", "gt_snapped")
 
 def snap_to_grid(points_mm: jax.Array, grid: VoxelGrid) -> jax.Array:
     """The grid node nearest to each point [..., 3] (mm): where a perfect CPN proposes."""
-    index = jnp.clip(jnp.round(grid.world_to_voxel(points_mm)), 0,
-                     jnp.asarray(grid.shape, jnp.float32) - 1)
+    index = jnp.round(grid.world_to_voxel(points_mm))
+    top = jnp.asarray(grid.shape, jnp.float32).reshape((1,) * (index.ndim - 1) + (3,)) - 1
+    index = jnp.clip(index, 0, top)
     return grid.voxel_to_world(index)
 
 

@@ -1,0 +1,123 @@
+"""End to end on the smoke config: train, resume, evaluate on every real dataset.
+
+* 2 steps + resume to 3 == 3 uninterrupted steps (bitwise on CPU), through
+  ``train_and_evaluate`` with the real model, data pipeline and checkpoints.
+* The trained smoke model is evaluated on the real Shelf and Campus fixtures (real
+  HRNet detections), the full Campus test frames (projected GT + noise) and the
+  Panoptic sample (GT 2D, 15 joints, GT roots), and ``evaluate.py`` writes its JSON.
+"""
+
+import json
+import pathlib
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from configs import smoke
+from vtp_jax import evaluation
+from vtp_jax.training import experiment
+
+
+REPO = pathlib.Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """Workdirs of a 2-then-3-step run and of an uninterrupted 3-step run."""
+    root = tmp_path_factory.mktemp("smoke")
+    resumed, straight = root / "resumed", root / "straight"
+    results = {}
+    for workdir, steps in ((resumed, 2), (resumed, 3), (straight, 3)):
+        config = smoke.get_config(f"steps={steps}")
+        results[(workdir, steps)] = experiment.train_and_evaluate(config, workdir)
+    return resumed, straight, results
+
+
+def test_resume_is_bitwise_identical(trained):
+    resumed, straight, results = trained
+    config = smoke.get_config("steps=3")
+    a, step_a = experiment.restore_variables(config, resumed)
+    b, step_b = experiment.restore_variables(config, straight)
+    assert step_a == step_b == 3
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    metrics = [json.loads(line) for line in (resumed / "metrics.jsonl").read_text().splitlines()]
+    assert [m["step"] for m in metrics if "loss" in m] == [1, 2, 3]
+    assert all(np.isfinite(m["loss"]) for m in metrics if "loss" in m)
+    final = results[(straight, 3)]
+    assert final["frames"] == 2 and "ap_25" in final
+
+
+def _variables(trained):
+    return experiment.restore_variables(smoke.get_config("steps=3"), trained[1])[0]
+
+
+@pytest.mark.parametrize("dataset", ["shelf", "campus"])
+def test_release_fixture_evaluation(trained, data_file, dataset):
+    folder = data_file(f"voxelpose_fixtures/{dataset}/actorsGT.mat").parent
+    config = smoke.get_config(f"dataset={dataset}")
+    result = evaluation.run(config, _variables(trained), dataset, data_dir=folder)
+    assert result["frames"] == [0, 1, 2]
+    assert result["input_2d"].startswith("real detections")
+    assert 0.0 <= result["pcp_average"] <= 100.0
+    assert set(result["data_files"]) == {"actors_gt", "calibration", "detections"}
+    assert all(len(f["sha256"]) == 64 for f in result["data_files"].values())
+    json.dumps(result)  # everything is JSON-serialisable
+
+
+def test_campus_projected_gt_with_noise(trained, data_file):
+    seq = data_file("campus_seq1/annotation_3d.json").parent
+    calibration = data_file("calibration/calibration_campus.json")
+    config = smoke.get_config("dataset=campus")
+    result = evaluation.run(config, _variables(trained), "campus_projected", data_dir=seq,
+                            calibration=calibration, noise=experiment.build_noise(config,
+                                                                                  force=True))
+    assert result["frames"] == 222  # 350-470 and 650-750 inclusive
+    assert result["input_2d"] == "projected GT + noise"
+    assert result["num_actor_frames"] > 0
+
+
+def test_panoptic_sample_ap(data_file):
+    seq = data_file("panoptic/160906_band1/calibration_160906_band1.json").parent
+    config = smoke.get_config("dataset=panoptic")
+    cameras, _ = experiment.build_cameras(config)
+    model = experiment.build_model(config)
+    variables = jax.jit(experiment.make_init_fn(
+        model, cameras, experiment.example_batch(config, 5)))(jax.random.key(0))
+    result = evaluation.run(config, variables, "panoptic", data_dir=seq.parent)
+    assert result["frames"] == 40  # two sequences of 20 frames
+    assert result["use_gt_roots"] is True
+    assert 0.0 <= result["ap_150"] <= 100.0 and result["num_gt"] > 0
+
+
+def test_evaluate_cli_writes_json(trained, data_file, tmp_path):
+    folder = data_file("voxelpose_fixtures/shelf/actorsGT.mat").parent
+    config = json.loads((trained[1] / "config.json").read_text())
+    config["space"] = smoke.get_config("dataset=shelf").space.to_dict()
+    config["data"]["input_wh"], config["data"]["heatmap_wh"] = [800, 608], [200, 152]
+    config_dir = tmp_path / "run"
+    config_dir.mkdir()
+    (config_dir / "checkpoints").symlink_to(trained[1] / "checkpoints")
+    (config_dir / "config.json").write_text(json.dumps(config))
+    out = tmp_path / "shelf.json"
+    proc = subprocess.run(
+        [sys.executable, "evaluate.py", "--checkpoint", str(config_dir), "--dataset", "shelf",
+         "--data_dir", str(folder), "--out", str(out)],
+        cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "pcp_average" in proc.stdout
+    result = json.loads(out.read_text())
+    assert result["checkpoint_step"] == 3 and result["deterministic"] is True
+    assert result["config"]["model"]["head_preset"] == "cpu-tiny"
+
+
+def test_evaluate_cli_missing_checkpoint_is_clear(tmp_path):
+    (tmp_path / "config.json").write_text(json.dumps(smoke.get_config().to_dict()))
+    proc = subprocess.run([sys.executable, "evaluate.py", "--checkpoint", str(tmp_path)],
+                          cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0
+    assert "no checkpoint found" in proc.stderr and str(tmp_path) in proc.stderr
+    assert "Traceback" not in proc.stderr
