@@ -9,7 +9,7 @@ from configs import common
 
 
 def get_config(arg=None):
-    a = common.parse_arg(arg, steps=400, head="cpu-tiny")
+    a = common.parse_arg(arg, steps=800, head="cpu-tiny")
     c = common.base_config()
     c.data.rig = "builtin"
     c.data.scene = "generic"

@@ -19,6 +19,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from vtp_jax.ops import conv3d as conv3d_ops
+
 
 Initializer = Callable[..., jax.Array]
 
@@ -129,8 +131,11 @@ def conv3d(features: int, kernel_size: int, in_features: int, *, init: str,
     else:
         raise ValueError(f"conv3d (vtp_jax/models/layers.py): init must be 'v2v' or 'torch', "
                          f"got {init!r}")
+    # The z-unfold conv is the same convolution, several times faster on CPU
+    # (vtp_jax/ops/conv3d.py).
     return nn.Conv(features, (kernel_size,) * 3, padding="SAME", kernel_init=kernel_init,
-                   bias_init=bias_init, name=name)
+                   bias_init=bias_init, name=name,
+                   conv_general_dilated=conv3d_ops.conv_general_dilated)
 
 
 class Conv3DBlock(nn.Module):

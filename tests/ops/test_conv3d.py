@@ -1,0 +1,64 @@
+"""The z-unfold 3D convolution equals lax.conv_general_dilated (values, grads, jit, vmap)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax import lax
+from jax.test_util import check_grads
+
+from vtp_jax.ops.conv3d import conv_general_dilated
+
+
+DN = ("NDHWC", "DHWIO", "NDHWC")
+
+
+def _reference(x, w, padding):
+    return lax.conv_general_dilated(x, w, (1, 1, 1), padding, dimension_numbers=DN,
+                                    precision=lax.Precision.HIGHEST)
+
+
+@pytest.mark.parametrize("kernel", [(1, 1, 1), (3, 3, 3), (7, 7, 7), (2, 2, 2), (3, 1, 5)])
+@pytest.mark.parametrize("padding", ["SAME", "VALID", ((1, 2), (0, 1), (2, 0))])
+def test_matches_lax(getkey, kernel, padding):
+    x = jax.random.normal(getkey(), (2, 9, 8, 7, 5))
+    w = jax.random.normal(getkey(), kernel + (5, 4))
+    got = conv_general_dilated(x, w, (1, 1, 1), padding, dimension_numbers=DN,
+                               precision=lax.Precision.HIGHEST)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(_reference(x, w, padding)),
+                               rtol=1e-4, atol=1e-4)
+
+
+def test_flax_dimension_numbers_and_fallbacks(getkey):
+    x = jax.random.normal(getkey(), (1, 6, 6, 6, 3))
+    w = jax.random.normal(getkey(), (3, 3, 3, 3, 2))
+    flax_dn = lax.ConvDimensionNumbers((0, 4, 1, 2, 3), (4, 3, 0, 1, 2), (0, 4, 1, 2, 3))
+    np.testing.assert_allclose(
+        np.asarray(conv_general_dilated(x, w, (1, 1, 1), "SAME", dimension_numbers=flax_dn)),
+        np.asarray(_reference(x, w, "SAME")), rtol=1e-4, atol=1e-4)
+    # Strided and dilated convs take lax's path and still agree with it.
+    for kwargs in (dict(window_strides=(2, 2, 2)), dict(rhs_dilation=(2, 2, 2))):
+        strides = kwargs.pop("window_strides", (1, 1, 1))
+        got = conv_general_dilated(x, w, strides, "SAME", dimension_numbers=DN, **kwargs)
+        want = lax.conv_general_dilated(x, w, strides, "SAME", dimension_numbers=DN, **kwargs)
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+
+
+def test_grads_jit_vmap(getkey):
+    x = jax.random.normal(getkey(), (1, 5, 4, 6, 2))
+    w = jax.random.normal(getkey(), (3, 3, 3, 2, 3))
+
+    def f(x, w):
+        return conv_general_dilated(x, w, (1, 1, 1), "SAME", dimension_numbers=DN)
+
+    with jax.enable_x64(True):
+        check_grads(f, (x.astype(jnp.float64), w.astype(jnp.float64)), order=2,
+                    modes=("fwd", "rev"))
+    np.testing.assert_allclose(np.asarray(jax.jit(f)(x, w)), np.asarray(f(x, w)), rtol=1e-6,
+                               atol=1e-6)
+    batched = jax.vmap(f, in_axes=(0, None))(jnp.stack([x, 2 * x]), w)
+    np.testing.assert_allclose(np.asarray(batched[1]), np.asarray(f(2 * x, w)), rtol=1e-5,
+                               atol=1e-5)
+    g_ours = jax.grad(lambda w: jnp.sum(f(x, w) ** 2))(w)
+    g_ref = jax.grad(lambda w: jnp.sum(_reference(x, w, "SAME") ** 2))(w)
+    np.testing.assert_allclose(np.asarray(g_ours), np.asarray(g_ref), rtol=1e-4, atol=1e-3)

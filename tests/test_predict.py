@@ -1,0 +1,334 @@
+"""The ``vtp-predict`` CLI on the Shelf calibration + VoxelPose fixture detections.
+
+One tiny checkpoint (configs/smoke.py, 1 step) is trained once per module. Its
+``config.json`` gets ``model.threshold = 0`` so every proposal slot is valid: the
+1-step CPN scores ~1e-4, below the trained threshold, and with no valid people the
+schema and pose-equality checks below would have nothing to compare.
+"""
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from configs import smoke
+from vtp_jax import predict
+from vtp_jax.data import detections as det_lib
+from vtp_jax.data.calibration import load_calibration, save_calibration_voxelpose
+from vtp_jax.data.rig_checks import panoptic_axis_change
+from vtp_jax.data.shelf_campus import read_detections
+from vtp_jax.geometry.space import estimate_capture_space
+from vtp_jax.geometry.voxels import VoxelGrid
+from vtp_jax.metrics.joints14 import coco17_to_joints14
+from vtp_jax.training import experiment
+
+from conftest import REPO_ROOT
+
+CALIBRATION = "calibration/calibration_shelf.json"
+DETECTIONS = "voxelpose_fixtures/shelf/pred_shelf_maskrcnn_hrnet_coco.pkl"
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    workdir = tmp_path_factory.mktemp("predict_ckpt")
+    experiment.train_and_evaluate(smoke.get_config("steps=1"), workdir)
+    path = workdir / "config.json"
+    config = json.loads(path.read_text())
+    config["model"]["threshold"] = 0.0
+    path.write_text(json.dumps(config))
+    return workdir
+
+
+@pytest.fixture
+def shelf(data_file):
+    """(calibration path, detections path, cameras dict, detections dict)."""
+    calib, dets = data_file(CALIBRATION), data_file(DETECTIONS)
+    cameras = load_calibration(calib)
+    return calib, dets, cameras, read_detections(dets, num_cameras=len(cameras))
+
+
+@pytest.fixture(scope="module")
+def worked_example(checkpoint, tmp_path_factory):
+    """The README example as a subprocess: (out dir, completed process)."""
+    from conftest import data_dir_path
+
+    data = data_dir_path()
+    if not (data / CALIBRATION).is_file() or not (data / DETECTIONS).is_file():
+        pytest.skip(f"real data missing under {data}")
+    out = tmp_path_factory.mktemp("worked_example")
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(REPO_ROOT / ".jax_cache"),
+               JAX_PLATFORMS="cpu")
+    proc = subprocess.run(
+        [sys.executable, "-m", "vtp_jax.predict", "--checkpoint", str(checkpoint),
+         "--calibration", str(data / CALIBRATION), "--detections", str(data / DETECTIONS),
+         "--out", str(out / "poses.json"), "--npz", str(out / "poses.npz"),
+         "--viz", str(out / "viz"), "--video", "--no-progress"],
+        cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=300)
+    return out, proc
+
+
+def _run_main(capsys, argv):
+    """(exit code, stdout, stderr) of ``predict.main(argv)``."""
+    try:
+        code = predict.main(argv)
+    except SystemExit as e:
+        code = e.code
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def _common_args(checkpoint, calibration, detections, out):
+    return ["--checkpoint", str(checkpoint), "--calibration", str(calibration),
+            "--detections", str(detections), "--out", str(out), "--no-progress"]
+
+
+# ----------------------------------------------------------------------------- (a)
+
+
+def test_worked_example_schema_npz_and_figures(worked_example, shelf):
+    out, proc = worked_example
+    assert proc.returncode == 0, proc.stderr
+    _, _, cameras, _ = shelf
+    doc = json.loads((out / "poses.json").read_text())
+    assert doc["format"] == "vtp-poses-v1" and doc["units"] == "mm"
+    assert doc["cameras"] == list(cameras)
+    assert doc["checkpoint_step"] == 1
+    space = doc["space"]
+    assert {"center_mm", "size_mm", "shape"} <= set(space)
+    assert len(space["center_mm"]) == len(space["size_mm"]) == len(space["shape"]) == 3
+    # Estimated from the rig (no override): the estimate's centre, the trained pitch.
+    center, size = estimate_capture_space(cameras, min_views=2)
+    np.testing.assert_allclose(space["center_mm"], center, atol=1e-3)
+    assert np.all(np.asarray(space["size_mm"]) >= np.asarray(size) - 1e-6)
+    trained = VoxelGrid((0.0, 0.0, 1000.0), (8000.0, 8000.0, 2000.0), (16, 16, 8))
+    np.testing.assert_allclose(space["voxel_mm"], trained.pitch_mm, rtol=1e-6)
+    assert "voxel size changed" not in proc.stderr
+
+    z = np.load(out / "poses.npz")
+    num_frames, k = 3, 3  # fixture frames, smoke max_proposals
+    assert z["frames"].tolist() == [0, 1, 2]
+    assert z["joints_coco17"].shape == (num_frames, k, 17, 3)
+    assert z["joints14"].shape == (num_frames, k, 14, 3)
+    assert z["scores"].shape == z["valid"].shape == (num_frames, k)
+    assert z["valid"].dtype == bool and z["valid"].all()  # threshold 0 (module docstring)
+    np.testing.assert_allclose(z["joints14"], coco17_to_joints14(z["joints_coco17"], "campus"),
+                               atol=1e-2)
+
+    assert [f["frame"] for f in doc["frames"]] == [0, 1, 2]
+    for f, frame in enumerate(doc["frames"]):
+        people = frame["people"]
+        assert len(people) == int(z["valid"][f].sum())
+        for slot, person in zip(np.flatnonzero(z["valid"][f]), people):
+            assert set(person) == {"score", "joints_coco17", "joints14"}
+            assert isinstance(person["score"], float)
+            j17, j14 = np.asarray(person["joints_coco17"]), np.asarray(person["joints14"])
+            assert j17.shape == (17, 3) and j14.shape == (14, 3)
+            assert np.isfinite(j17).all()
+            np.testing.assert_allclose(j17, z["joints_coco17"][f, slot], atol=1e-3)
+            # Joints lie near the capture box (a 2 m cube around a proposal inside it).
+            lo = np.asarray(space["center_mm"]) - np.asarray(space["size_mm"]) / 2 - 1000.0
+            hi = np.asarray(space["center_mm"]) + np.asarray(space["size_mm"]) / 2 + 1000.0
+            assert np.all((j17 >= lo) & (j17 <= hi))
+
+    for frame in (0, 1, 2):
+        for name in ("scene", "views", "cpn"):
+            path = out / "viz" / f"{name}_{frame}.png"
+            assert path.is_file() and path.stat().st_size > 0, path
+    assert (out / "viz" / "views.mp4").stat().st_size > 0
+
+
+# ----------------------------------------------------------------------------- (b)
+
+
+def _assert_same_detections(a, b):
+    assert sorted(a) == sorted(b)
+    for f in a:
+        for field in ("poses", "scores", "count", "missing"):
+            np.testing.assert_allclose(getattr(a[f], field), getattr(b[f], field), atol=1e-4,
+                                       err_msg=f"frame {f}, {field}")
+
+
+def test_generic_json_gives_the_same_poses(worked_example, shelf, checkpoint, tmp_path):
+    calib, _, cameras, dets = shelf
+    path = tmp_path / "detections.json"
+    det_lib.write_detections_json(path, dets, cameras=list(cameras))
+    frames = predict.predict_poses(checkpoint, calib, path, progress=False)
+    expected = json.loads((worked_example[0] / "poses.json").read_text())["frames"]
+    assert [f["frame"] for f in frames] == [f["frame"] for f in expected]
+    for got, want in zip(frames, expected):
+        assert len(got["people"]) == len(want["people"]) > 0
+        for p, q in zip(got["people"], want["people"]):
+            np.testing.assert_allclose(p["joints_coco17"], q["joints_coco17"], atol=1e-2)
+            np.testing.assert_allclose(p["joints14"], q["joints14"], atol=1e-2)
+            assert p["score"] == pytest.approx(q["score"], rel=1e-4, abs=1e-7)
+
+
+def test_folder_and_coco_formats_read_like_the_pickle(shelf, tmp_path):
+    _, _, cameras, dets = shelf
+    names = list(cameras)
+    folder = tmp_path / "per_camera"
+    folder.mkdir()
+    for v, name in enumerate(names):
+        one = {f: det_lib.FrameDetections(d.poses[v:v + 1], d.scores[v:v + 1],
+                                          d.count[v:v + 1], d.missing[v:v + 1])
+               for f, d in dets.items()}
+        det_lib.write_detections_json(folder / f"{name}.json", one, cameras=[name])
+    _assert_same_detections(predict.load_detections(folder, cameras), dets)
+
+    results, image_map = [], {}
+    for f, d in dets.items():
+        for v, name in enumerate(names):
+            image_id = 100 * f + v
+            image_map[str(image_id)] = [f, name]
+            for pose, score in zip(d.view(v), d.scores[v]):
+                results.append({"image_id": image_id, "category_id": 1,
+                                "keypoints": pose.reshape(-1).tolist(), "score": float(score)})
+    coco, map_path = tmp_path / "coco.json", tmp_path / "image_map.json"
+    coco.write_text(json.dumps(results))
+    map_path.write_text(json.dumps(image_map))
+    _assert_same_detections(predict.load_detections(coco, cameras, image_map=map_path), dets)
+    with pytest.raises(predict.PredictError, match="--image-map"):
+        predict.load_detections(coco, cameras)
+    (folder / "cam_x.json").write_text("{}")
+    with pytest.raises(predict.PredictError, match="cam_x.json"):
+        predict.load_detections(folder, cameras)
+
+
+# ----------------------------------------------------------------------------- (c)
+
+
+def test_metres_calibration_exits_2(checkpoint, shelf, tmp_path, capsys):
+    _, dets_path, cameras, _ = shelf
+    metres = {n: dataclasses.replace(c, T=np.asarray(c.T) / 1000.0) for n, c in cameras.items()}
+    save_calibration_voxelpose(metres, tmp_path / "calib_m.json")
+    code, _, err = _run_main(capsys, _common_args(checkpoint, tmp_path / "calib_m.json",
+                                                  dets_path, tmp_path / "p.json"))
+    assert code == 2
+    assert "units_metres" in err and "metres" in err and "mm" in err
+    assert not (tmp_path / "p.json").exists()
+
+
+def test_y_vertical_world_exits_2_with_axis_hint(checkpoint, shelf, tmp_path, capsys):
+    _, dets_path, cameras, _ = shelf
+    save_calibration_voxelpose(panoptic_axis_change(cameras, up="+y"), tmp_path / "y.json")
+    code, _, err = _run_main(capsys, _common_args(checkpoint, tmp_path / "y.json", dets_path,
+                                                  tmp_path / "p.json"))
+    assert code == 2
+    assert "world_not_z_up" in err and "z up" in err and "axis change" in err
+
+
+def test_one_camera_exits_2(checkpoint, shelf, tmp_path, capsys):
+    _, dets_path, cameras, _ = shelf
+    save_calibration_voxelpose({"0": cameras["0"]}, tmp_path / "one.json")
+    code, _, err = _run_main(capsys, _common_args(checkpoint, tmp_path / "one.json", dets_path,
+                                                  tmp_path / "p.json"))
+    assert code == 2
+    assert "1 camera(s)" in err and "at least 2" in err
+
+
+def test_detections_outside_image_warn_and_still_predict(checkpoint, shelf, tmp_path, capsys):
+    calib, _, cameras, dets = shelf
+    w = float(cameras["0"].image_wh[0])
+    shifted = {}
+    for f, d in dets.items():
+        poses = d.poses.copy()
+        poses[..., 0] += 0.45 * w  # a resized-image mistake: many joints off the right edge
+        shifted[f] = d._replace(poses=poses)
+    path = tmp_path / "shifted.json"
+    det_lib.write_detections_json(path, shifted, cameras=list(cameras))
+    code, _, err = _run_main(capsys, _common_args(checkpoint, calib, path, tmp_path / "p.json")
+                             + ["--max-frames", "1"])
+    assert code == 0, err
+    assert "[warning] detections_outside_image" in err
+    assert len(json.loads((tmp_path / "p.json").read_text())["frames"]) == 1
+
+
+# ----------------------------------------------------------------------------- (d)
+
+
+def test_space_override_and_voxel_size_warning(checkpoint, shelf, tmp_path, capsys):
+    calib, dets_path, _, _ = shelf
+    center, size = [500.0, -300.0, 1000.0], [6000.0, 6000.0, 2000.0]
+    code, _, err = _run_main(capsys, _common_args(checkpoint, calib, dets_path,
+                                                  tmp_path / "p.json")
+                             + ["--space-center", *map(str, center), "--space-size",
+                                *map(str, size), "--max-voxels", "1000", "--max-frames", "1"])
+    assert code == 0, err
+    assert "voxel size changed" in err
+    space = json.loads((tmp_path / "p.json").read_text())["space"]
+    np.testing.assert_allclose(space["center_mm"], center)
+    assert np.all(np.asarray(space["size_mm"]) >= np.asarray(size) - 1e-6)
+    assert np.prod(space["shape"]) <= 1000
+    trained_pitch = VoxelGrid((0.0, 0.0, 1000.0), (8000.0, 8000.0, 2000.0), (16, 16, 8)).pitch_mm
+    assert np.all(np.asarray(space["voxel_mm"]) > np.asarray(trained_pitch))
+
+
+def test_resolve_space_keeps_pitch_and_fills_missing_parts(shelf):
+    _, _, cameras, _ = shelf
+    trained = VoxelGrid((0.0, 0.0, 1000.0), (8000.0, 8000.0, 2000.0), (16, 16, 8))
+    est_center, _ = estimate_capture_space(cameras, min_views=2)
+    grid, warning = predict.resolve_space(cameras, trained, size_mm=(4000.0, 4000.0, 2000.0))
+    assert warning is None
+    np.testing.assert_allclose(grid.center_mm, est_center)
+    np.testing.assert_allclose(grid.pitch_mm, trained.pitch_mm)
+    assert all(n % 4 == 0 for n in grid.shape)
+    with pytest.raises(predict.PredictError, match="space size"):
+        predict.resolve_space(cameras, trained, center_mm=(0.0, 0.0, 1000.0),
+                              size_mm=(1.0, 2.0))
+
+
+# ----------------------------------------------------------------------------- evaluate --viz
+
+
+def _same(a: dict, b: dict) -> bool:
+    """Equal results, NaN == NaN (per-actor metrics are NaN for absent actors)."""
+    return json.dumps(a, sort_keys=True, default=str) == json.dumps(b, sort_keys=True, default=str)
+
+
+def test_evaluation_predictions_leave_results_unchanged(checkpoint, data_file, tmp_path):
+    from vtp_jax import evaluation
+
+    config = predict.load_run_config(checkpoint)
+    variables, _ = experiment.restore_variables(config, checkpoint)
+    release = data_file(DETECTIONS).parent
+    plain = evaluation.evaluate_release(config, variables, data_dir=release, dataset="shelf")
+    result, preds = evaluation.evaluate_release(config, variables, data_dir=release,
+                                                dataset="shelf", return_predictions=True)
+    assert _same(result, plain)
+    f, k = len(preds["frames"]), int(config.model.max_proposals)
+    assert preds["joints_mm"].shape == (f, k, 17, 3) and preds["valid"].shape == (f, k)
+    assert preds["gt_joints_mm"].shape[0] == f and preds["gt_joints_mm"].shape[2:] == (14, 3)
+    assert preds["root_volume"].shape == (f,) + tuple(preds["grid"].shape)
+    assert list(preds["cameras"]) == ["0", "1", "2", "3", "4"]
+
+    seq, calib = data_file("campus_seq1"), data_file("calibration/calibration_campus.json")
+    kwargs = dict(seq_dir=seq, calibration=calib, frames=[350, 351])
+    plain = evaluation.evaluate_campus_projected(config, variables, **kwargs)
+    result, preds = evaluation.evaluate_campus_projected(config, variables,
+                                                         return_predictions=True, **kwargs)
+    assert _same(result, plain)
+    assert preds["frames"] == [350, 351] and preds["gt_present"].shape[0] == 2
+    paths = predict.write_eval_figures(tmp_path, preds)
+    assert sorted(p.name for p in paths) == sorted(
+        f"{n}_{f}.png" for n in ("scene", "views", "cpn") for f in (350, 351))
+    assert all(p.stat().st_size > 0 for p in paths)
+
+
+def test_evaluate_py_viz_flag(checkpoint, data_file, tmp_path):
+    release = data_file(DETECTIONS).parent
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(REPO_ROOT / ".jax_cache"),
+               JAX_PLATFORMS="cpu")
+    proc = subprocess.run(
+        [sys.executable, "evaluate.py", "--checkpoint", str(checkpoint), "--dataset", "shelf",
+         "--data_dir", str(release), "--viz", str(tmp_path / "viz"),
+         "--out", str(tmp_path / "r.json")],
+        cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    for frame in (0, 1, 2):
+        for name in ("scene", "views", "cpn"):
+            assert (tmp_path / "viz" / f"{name}_{frame}.png").stat().st_size > 0
+    assert "pcp_average" in json.loads((tmp_path / "r.json").read_text())
