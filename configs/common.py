@@ -8,6 +8,8 @@ world lengths, voxels for grid shapes (``_shape``), pixels (``_wh``) for images.
 
 import ml_collections
 
+from vtp_jax.data import rigs
+
 
 def parse_arg(arg, **defaults):
     """Parses ``"cpu,heads=4"`` into a ConfigDict over ``defaults``.
@@ -30,14 +32,16 @@ def parse_arg(arg, **defaults):
     return out
 
 
-# Capture spaces of PROTOCOLS.md 1.5: centre and size in mm, CPN grid in voxels.
+def _space(grid) -> dict:
+    return dict(center_mm=grid.center_mm, size_mm=grid.size_mm, cpn_shape=grid.shape)
+
+
+# Capture spaces of PROTOCOLS.md 1.5 (centre and size in mm, CPN grid in voxels), from
+# their one definition in vtp_jax.data.rigs.
 SPACES = {
-    "shelf": dict(center_mm=(450.0, -320.0, 800.0), size_mm=(8000.0, 8000.0, 2000.0),
-                  cpn_shape=(80, 80, 20)),
-    "campus": dict(center_mm=(3000.0, 4500.0, 1000.0), size_mm=(12000.0, 12000.0, 2000.0),
-                   cpn_shape=(80, 80, 20)),
-    "panoptic": dict(center_mm=(0.0, -500.0, 800.0), size_mm=(8000.0, 8000.0, 2000.0),
-                     cpn_shape=(80, 80, 20)),
+    "shelf": _space(rigs.SHELF_SPACE),
+    "campus": _space(rigs.CAMPUS_SPACE),
+    "panoptic": _space(rigs.PANOPTIC_SPACE),
     # The built-in demo rig (vtp_jax.data.rigs.default_rig): an 8 x 8 m room.
     "builtin": dict(center_mm=(0.0, 0.0, 1000.0), size_mm=(8000.0, 8000.0, 2000.0),
                     cpn_shape=(32, 32, 8)),
@@ -59,6 +63,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.heatmap_wh = (200, 152)  # heatmap, px (stride 4)
     c.data.num_joints = 17
     c.data.max_people = 10  # P_max (padded persons)
+    c.data.num_people = ()  # (lo, hi) people per synthetic scene; () = the preset's
     c.data.num_workers = 1  # data threads ahead of the train step
     c.data.val_seed = 10_000  # held-out synthetic validation (never the test set)
     c.data.val_samples = 32
@@ -114,7 +119,8 @@ def base_config() -> ml_collections.ConfigDict:
 def apply_cpu_scale(c, *, voxelpose: bool = False) -> None:
     """Shrinks a paper-scale config to train in about an hour on 2 CPU cores: a
     40x40x12-voxel CPN grid (about 200 mm pitch on Shelf), 16^3 person cubes (133 mm
-    pitch), the ``cpu-small`` head, narrower V2V widths, batch 2."""
+    pitch), the ``cpu-small`` head, narrower V2V widths with a k3 front conv, 1-5 people
+    per scene and 5 proposal slots (every slot costs a head evaluation), batch 1."""
     c.space.cpn_shape = (40, 40, 12)  # voxels
     c.cube.shape = (16, 16, 16)  # voxels over the 2000 mm cube
     c.model.cpn_widths = (8, 16, 32, 64)
@@ -122,9 +128,12 @@ def apply_cpu_scale(c, *, voxelpose: bool = False) -> None:
     if not voxelpose:
         c.model.head_preset = "cpu-small"
         c.model.head_options = ml_collections.ConfigDict()
+    c.data.num_people = (1, 5)
+    c.data.max_people = 5
+    c.model.max_proposals = 5
     c.train.head_proposals = "gt_snapped"
-    c.train.steps = 6000
-    c.train.batch_size = 2
+    c.train.steps = 4000
+    c.train.batch_size = 1
     c.train.learning_rate = 5e-4
     c.train.schedule = "warmup_cosine"
     c.train.warmup_steps = 200

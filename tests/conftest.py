@@ -26,6 +26,16 @@ def require_data() -> bool:
     return os.environ.get("VTP_REQUIRE_DATA", "0") not in ("", "0", "false", "False")
 
 
+@pytest.fixture(scope="module")
+def fast_compiles():
+    """Module-wide ``jax_disable_most_optimizations``: XLA optimisations cost more compile
+    time than they save on tiny shapes (use with ``pytest.mark.usefixtures``)."""
+    old = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", True)
+    yield
+    jax.config.update("jax_disable_most_optimizations", old)
+
+
 @pytest.fixture
 def key():
     """A fresh typed PRNG key (same seed in every test: tests are deterministic)."""

@@ -15,13 +15,7 @@ from vtp_jax.models.registry import get_model
 from vtp_jax.models.vtp_head import vtp_head_preset
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _fast_compiles():
-    """XLA optimisations cost more compile time than they save on these tiny shapes."""
-    old = jax.config.read("jax_disable_most_optimizations")
-    jax.config.update("jax_disable_most_optimizations", True)
-    yield
-    jax.config.update("jax_disable_most_optimizations", old)
+pytestmark = pytest.mark.usefixtures("fast_compiles")
 
 
 J = 3

@@ -10,13 +10,7 @@ from vtp_jax.models.layers import (Conv3DBlock, Deconv3DBlock, MaskedBatchNorm, 
                                    Res3DBlock, count_params)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _fast_compiles():
-    """XLA optimisations cost more compile time than they save on these tiny shapes."""
-    old = jax.config.read("jax_disable_most_optimizations")
-    jax.config.update("jax_disable_most_optimizations", True)
-    yield
-    jax.config.update("jax_disable_most_optimizations", old)
+pytestmark = pytest.mark.usefixtures("fast_compiles")
 
 
 def _run(module, x, variables, mask=None, train=True):

@@ -10,13 +10,7 @@ from vtp_jax.models.prn import PoseRegressionNet
 from vtp_jax.models.v2v import V2VNet
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _fast_compiles():
-    """XLA optimisations cost more compile time than they save on these tiny shapes."""
-    old = jax.config.read("jax_disable_most_optimizations")
-    jax.config.update("jax_disable_most_optimizations", True)
-    yield
-    jax.config.update("jax_disable_most_optimizations", old)
+pytestmark = pytest.mark.usefixtures("fast_compiles")
 
 
 TINY = (4, 4, 8, 8)

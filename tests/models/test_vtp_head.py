@@ -14,13 +14,7 @@ from vtp_jax.ops.attention import get_attention_fn
 from vtp_jax.ops.soft_argmax import soft_argmax
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _fast_compiles():
-    """XLA optimisations cost more compile time than they save on these tiny shapes."""
-    old = jax.config.read("jax_disable_most_optimizations")
-    jax.config.update("jax_disable_most_optimizations", True)
-    yield
-    jax.config.update("jax_disable_most_optimizations", old)
+pytestmark = pytest.mark.usefixtures("fast_compiles")
 
 
 J = 3

@@ -62,3 +62,19 @@ def test_grads_jit_vmap(getkey):
     g_ours = jax.grad(lambda w: jnp.sum(f(x, w) ** 2))(w)
     g_ref = jax.grad(lambda w: jnp.sum(_reference(x, w, "SAME") ** 2))(w)
     np.testing.assert_allclose(np.asarray(g_ours), np.asarray(g_ref), rtol=1e-4, atol=1e-3)
+
+
+def test_conv_transpose_2x_matches_flax(getkey):
+    import flax.linen as nn
+
+    from vtp_jax.ops.conv3d import conv_transpose_2x
+
+    x = jax.random.normal(getkey(), (2, 5, 4, 3, 6))
+    module = nn.ConvTranspose(7, (2, 2, 2), strides=(2, 2, 2), padding="VALID", use_bias=False)
+    variables = module.init(getkey(), x)
+    kernel = variables["params"]["kernel"]
+    np.testing.assert_allclose(np.asarray(conv_transpose_2x(x, kernel)),
+                               np.asarray(module.apply(variables, x)), rtol=1e-5, atol=1e-5)
+    with jax.enable_x64(True):
+        check_grads(conv_transpose_2x, (x.astype(jnp.float64), kernel.astype(jnp.float64)),
+                    order=2, modes=("fwd", "rev"))

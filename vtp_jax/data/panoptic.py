@@ -22,6 +22,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from vtp_jax.data.calibration import PANOPTIC_AXES, PANOPTIC_VOXELPOSE_CAMERAS
 from vtp_jax.skeletons import COCO17_NAMES  # noqa: F401  (re-exported)
 
 
@@ -31,9 +32,9 @@ ROOT_JOINT = 2
 VIS_THRESHOLD = 0.1
 CM_TO_MM = 10.0
 # Row-vector product p @ M maps Panoptic (x, y, z) (y down) to (x, z, -y) (z up).
-PANOPTIC_TO_WORLD = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+PANOPTIC_TO_WORLD = PANOPTIC_AXES
 # (panel, node) of the five HD cameras VoxelPose uses, in its order.
-PANOPTIC_DEFAULT_CAMERAS = [(0, 12), (0, 6), (0, 23), (0, 13), (0, 3)]
+PANOPTIC_DEFAULT_CAMERAS = list(PANOPTIC_VOXELPOSE_CAMERAS)
 PANOPTIC_IMAGE_WH = (1920, 1080)
 JOINTS19_NAMES = (
     "neck", "nose", "body_center", "l_shoulder", "l_elbow", "l_wrist", "l_hip", "l_knee",

@@ -28,6 +28,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from vtp_jax.data.calibration import PANOPTIC_AXES
 from vtp_jax.geometry.cameras import Camera
 from vtp_jax.geometry.space import SpaceError, as_stacked_cameras, estimate_capture_space, visible
 from vtp_jax.geometry.voxels import VoxelGrid
@@ -47,7 +48,7 @@ FLAT_AXIS_RATIO = 0.15
 OUTSIDE_FRACTION = 0.1
 MIN_VIEWS = 2
 # Panoptic's y-down world -> z-up world (PROTOCOLS.md 1.2): R' = R M, T' = M^T T.
-PANOPTIC_M = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+PANOPTIC_M = PANOPTIC_AXES
 
 
 class RigCheckError(ValueError):

@@ -154,51 +154,24 @@ def default_rig(num_cameras: int = 4, *, space_size_mm=(8000.0, 8000.0),
 
 
 def space_for_rig(cameras: Camera, *, min_views: int = 2, height_mm: float = 2000.0,
-                  floor_z_mm: float = 0.0, person_height_mm: float = 1800.0,
-                  max_distance_mm: float = 12000.0, step_mm: float = 100.0,
-                  shape=(80, 80, 20)) -> VoxelGrid:
-    """A generic capture grid: the floor box where >= ``min_views`` cameras see a person.
+                  floor_z_mm: float = 0.0, shape=(80, 80, 20)) -> VoxelGrid:
+    """A generic capture grid of ``shape`` voxels over the space the rig sees.
 
-    Floor points on a ``step_mm`` lattice inside the xy bbox of the camera centres
-    (cameras stand around the space) count as seen by a camera when both the floor
-    point and the point ``person_height_mm`` above it project in front of it, inside
-    its image, and the point is within ``max_distance_mm`` of it horizontally
-    (farther people are too small to detect). The box is the xy bbox of the points
-    seen by at least ``min_views`` cameras; its height covers
-    [floor_z, floor_z + height_mm].
+    The box is ``vtp_jax.geometry.space.estimate_capture_space`` (the floor region where
+    >= ``min_views`` cameras see a standing person well enough), ``height_mm`` tall.
+    Keep each axis of ``shape`` divisible by 4 for the V2V net.
 
-    Args:
-      cameras: V-stacked ``Camera``.
-      min_views: views that must see a floor point for it to count.
-      height_mm: box height (2000 mm by default: people are below it).
-      floor_z_mm: floor height, mm.
-      person_height_mm: height of the standing person that must be seen whole, mm.
-      max_distance_mm: horizontal camera-to-point distance limit, mm.
-      step_mm: lattice step, mm.
-      shape: grid shape (Nx, Ny, Nz); keep each divisible by 4 for the V2V net.
-
-    Returns:
-      ``VoxelGrid`` whose node bbox is that box.
+    Raises:
+      RigError: ``min_views`` is not in [1, V] or no floor point is seen by that many.
     """
-    cam = _np_cameras(cameras)
-    if not 1 <= min_views <= cam["R"].shape[0]:
-        raise RigError(f"space_for_rig: min_views must be in [1, V={cam['R'].shape[0]}], "
-                       f"got {min_views}")
-    lo, hi = cam["T"][:, :2].min(axis=0), cam["T"][:, :2].max(axis=0)
-    gx, gy = np.meshgrid(np.arange(lo[0], hi[0] + step_mm / 2, step_mm),
-                         np.arange(lo[1], hi[1] + step_mm / 2, step_mm), indexing="ij")
-    floor = np.stack([gx, gy, np.full_like(gx, floor_z_mm)], -1).reshape(-1, 3)  # [N, 3]
-    top = floor + np.array([0.0, 0.0, person_height_mm])
-    seen = np.ones((cam["R"].shape[0], len(floor)), bool)  # [V, N]
-    for points in (floor, top):
-        uv, in_front = project_points_np(cameras, points)
-        seen &= in_front & inside_image_np(cameras, uv)
-    distance = np.linalg.norm(floor[None, :, :2] - cam["T"][:, None, :2], axis=-1)  # [V, N]
-    seen &= distance <= max_distance_mm
-    covered = floor[seen.sum(axis=0) >= min_views]
-    if len(covered) == 0:
-        raise RigError(f"space_for_rig: no floor point is seen by {min_views} cameras")
-    lo, hi = covered[:, :2].min(axis=0), covered[:, :2].max(axis=0)
-    center = ((lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, floor_z_mm + height_mm / 2)
-    size = (max(hi[0] - lo[0], step_mm), max(hi[1] - lo[1], step_mm), height_mm)
+    from vtp_jax.geometry.space import SpaceError, estimate_capture_space
+
+    num_views = int(np.asarray(cameras.R).reshape(-1, 3, 3).shape[0])
+    if not 1 <= min_views <= num_views:
+        raise RigError(f"space_for_rig: min_views must be in [1, V={num_views}], got {min_views}")
+    try:
+        center, size = estimate_capture_space(cameras, floor_z_mm=floor_z_mm,
+                                              height_mm=height_mm, min_views=min_views)
+    except SpaceError as e:
+        raise RigError(f"space_for_rig: {e}") from e
     return VoxelGrid(center_mm=center, size_mm=size, shape=tuple(shape))

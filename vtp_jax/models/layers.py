@@ -185,6 +185,23 @@ class MaxPool3D(nn.Module):
         return nn.max_pool(x, (self.window,) * 3, strides=(self.window,) * 3, padding="VALID")
 
 
+class _ConvTranspose2x(nn.Module):
+    """``nn.ConvTranspose(features, (2, 2, 2), strides=(2, 2, 2), padding="VALID")`` with
+    the same parameters (kernel [2, 2, 2, C, O], bias [O]), computed by
+    ``ops.conv3d.conv_transpose_2x`` (an einsum instead of a dilated conv)."""
+
+    features: int
+    kernel_init: Callable
+    bias_init: Callable
+
+    @nn.compact
+    def __call__(self, x):
+        kernel = self.param("kernel", self.kernel_init, (2, 2, 2, x.shape[-1], self.features))
+        bias = self.param("bias", self.bias_init, (self.features,))
+        bias = bias.reshape((1,) * (x.ndim - 1) + (-1,))  # explicit broadcast
+        return conv3d_ops.conv_transpose_2x(x, kernel) + bias
+
+
 class Deconv3DBlock(nn.Module):
     """ConvTranspose3d(k2, s2) + BN + ReLU (``Upsample3DBlock``): doubles X, Y, Z."""
 
@@ -200,8 +217,7 @@ class Deconv3DBlock(nn.Module):
             # torch ConvTranspose fan_in is computed on the (in, out, k, k, k) weight: out*k^3.
             kernel_init = nn.initializers.variance_scaling(1.0 / 3.0, "fan_out", "uniform")
             bias_init = torch_bias_init(self.features * 8)
-        x = nn.ConvTranspose(self.features, (2, 2, 2), strides=(2, 2, 2), padding="VALID",
-                             kernel_init=kernel_init, bias_init=bias_init)(x)
+        x = _ConvTranspose2x(self.features, kernel_init, bias_init, name="ConvTranspose_0")(x)
         x = MaskedBatchNorm(axis_name=self.bn_axis_name)(x, mask, train=train)
         return nn.relu(x)
 

@@ -74,3 +74,23 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
         preferred_element_type=preferred_element_type)  # [B*Z', X', Y', O]
     x_out, y_out = out.shape[1], out.shape[2]
     return out.reshape(b, z_out, x_out, y_out, o).transpose(0, 2, 3, 1, 4)  # [B, X', Y', Z', O]
+
+
+def conv_transpose_2x(x, kernel):
+    """Transposed 3D conv with kernel 2, stride 2, 'VALID' (V2V's upsampling) as one
+    einsum: every input voxel writes its own 2x2x2 output block, so there is no overlap
+    and no dilated convolution to run (XLA's CPU path for that is slow).
+
+    Equals ``flax.linen.ConvTranspose(O, (2, 2, 2), strides=(2, 2, 2), padding="VALID")``
+    (whose kernel is applied flipped) without the bias.
+
+    Args:
+      x: [B, X, Y, Z, C].
+      kernel: [2, 2, 2, C, O] (flax ``ConvTranspose`` layout).
+
+    Returns:
+      [B, 2X, 2Y, 2Z, O].
+    """
+    y = jnp.einsum("bxyzc,ijkco->bxiyjzko", x, kernel[::-1, ::-1, ::-1])  # [B,X,2,Y,2,Z,2,O]
+    b, nx, _, ny, _, nz, _, o = y.shape
+    return y.reshape(b, 2 * nx, 2 * ny, 2 * nz, o)

@@ -15,6 +15,7 @@ Batches: a frame is the unit of ``VTPNet``; a batch of B frames is vmapped with
 the batch (see ``vtp_jax.models.detector``).
 """
 
+import dataclasses
 import functools
 import logging
 import pathlib
@@ -126,15 +127,23 @@ def build_optimizer(config):
 
 
 def build_scene(config, cameras, capture):
+    """The scene preset; ``config.data.num_people`` (lo, hi), when set, overrides its
+    people-per-scene range (CPU configs use fewer people: every padded slot costs a
+    head evaluation)."""
     scene = config.data.scene
     if scene == "shelf":
-        return synthetic.SHELF_SCENE
-    if scene == "campus":
-        return synthetic.CAMPUS_SCENE
-    if scene == "generic":
-        return synthetic.generic_scene_config(
+        preset = synthetic.SHELF_SCENE
+    elif scene == "campus":
+        preset = synthetic.CAMPUS_SCENE
+    elif scene == "generic":
+        preset = synthetic.generic_scene_config(
             cameras, capture, num_people=(1, min(5, int(config.data.max_people))))
-    raise ConfigError(f"config.data.scene: expected 'shelf', 'campus' or 'generic', got {scene!r}")
+    else:
+        raise ConfigError(f"config.data.scene: expected 'shelf', 'campus' or 'generic', got "
+                          f"{scene!r}")
+    if config.data.get("num_people"):
+        preset = dataclasses.replace(preset, num_people=tuple(config.data.num_people))
+    return preset
 
 
 def build_dataset(config, cameras, bank, *, seed: int) -> pipeline.SyntheticDataset:
