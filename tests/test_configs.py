@@ -1,0 +1,65 @@
+"""Every config variant validates; invalid configs fail at start with the field named."""
+
+import pytest
+
+from configs import campus, demo, panoptic, shelf, smoke
+from vtp_jax.training import experiment
+from vtp_jax.training.experiment import ConfigError, validate_config
+
+
+VARIANTS = [(shelf, ""), (shelf, "paper"), (shelf, "cpu"), (shelf, "voxelpose"),
+            (shelf, "cpu,voxelpose"), (campus, ""), (campus, "paper"), (campus, "cpu"),
+            (panoptic, ""), (panoptic, "proposals"), (demo, ""), (smoke, ""),
+            (smoke, "dataset=shelf"), (smoke, "dataset=campus"), (smoke, "dataset=panoptic")]
+
+
+@pytest.mark.parametrize("module,arg", VARIANTS)
+def test_variants_validate_against_their_rig(module, arg, data_dir):
+    config = module.get_config(arg)
+    cameras, names = experiment.build_cameras(config)
+    assert len(names) == cameras.R.shape[0] >= 2
+    validate_config(config, cameras)
+
+
+def test_unknown_variant_is_an_error():
+    with pytest.raises(ValueError, match="unknown"):
+        shelf.get_config("papr")
+
+
+def _broken(**changes):
+    config = smoke.get_config()
+    for path, value in changes.items():
+        node = config
+        *parents, leaf = path.split(".")
+        for p in parents:
+            node = node[p]
+        node[leaf] = value
+    return config
+
+
+@pytest.mark.parametrize("changes,message", [
+    ({"space.cpn_shape": (18, 16, 8)}, r"space.cpn_shape.*divisible by 4"),
+    ({"cube.shape": (6, 6, 6)}, r"cube.shape.*not divisible by the bucket size"),
+    ({"space.size_mm": (8.0, 8.0, 2.0)}, r"looks like metres"),
+    ({"model.name": "resnet"}, r"model.name"),
+    ({"model.head_preset": "huge"}, r"model.head_preset"),
+    ({"space.cpn_shape": (16, 16)}, r"space.cpn_shape"),
+])
+def test_invalid_configs_name_the_field(changes, message):
+    with pytest.raises(ConfigError, match=message):
+        validate_config(_broken(**changes))
+
+
+def test_space_no_camera_sees_is_rejected():
+    config = _broken(**{"space.center_mm": (0.0, 0.0, 90_000.0)})
+    cameras, _ = experiment.build_cameras(config)
+    with pytest.raises(ConfigError, match=r"seen by 0 of 2 cameras"):
+        validate_config(config, cameras)
+
+
+def test_bad_head_proposals_is_rejected():
+    config = smoke.get_config()
+    cameras, _ = experiment.build_cameras(config)
+    with pytest.raises(ConfigError, match="head_proposals"):
+        experiment.make_loss_fn(experiment.build_model(config), cameras,
+                                head_proposals="oracle")
