@@ -3,7 +3,7 @@ real 2D detections (frames 300-600).
 
   python train.py --config configs/shelf.py --workdir runs/shelf             # released VTP
   python train.py --config configs/shelf.py:paper --workdir runs/shelf_paper # paper's text
-  python train.py --config configs/shelf.py:cpu --workdir runs/shelf_cpu     # ~1 h on 2 cores
+  python train.py --config configs/shelf.py:cpu --workdir runs/shelf_cpu     # ~1.5 h on 2 cores
   python evaluate.py --checkpoint runs/shelf_cpu --dataset shelf \
       --data-dir ../shared/data/voxelpose_fixtures/shelf
 

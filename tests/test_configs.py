@@ -63,3 +63,16 @@ def test_bad_head_proposals_is_rejected():
     with pytest.raises(ConfigError, match="head_proposals"):
         experiment.make_loss_fn(experiment.build_model(config), cameras,
                                 head_proposals="oracle")
+
+
+def test_nan_heatmap_is_a_clear_error():
+    import numpy as np
+
+    from vtp_jax import evaluation
+
+    heatmaps = np.zeros((2, 3, 17, 8, 8), np.float32)
+    heatmaps[1, 2, 5, 3, 4] = np.nan
+    with pytest.raises(evaluation.HeatmapError, match=r"frame index 1, view 2, joint 5"):
+        evaluation.predict_batches(None, None, heatmaps, 2)
+    with pytest.raises(evaluation.HeatmapError, match=r"\[F, V, J, H, W\]"):
+        evaluation.predict_batches(None, None, heatmaps[0], 2)

@@ -30,13 +30,34 @@ def sha256(path) -> str:
     return h.hexdigest()
 
 
+class HeatmapError(ValueError):
+    """Input heatmaps that the network cannot use (wrong rank, NaN/inf)."""
+
+
+def check_heatmaps(heatmaps: np.ndarray, where: str = "heatmaps") -> None:
+    """Host-side check of [F, V, J, H, W] input heatmaps: a NaN or inf would silently
+    become 0 inside the project layer (the reference's NaN -> 0 rule), so it is an error
+    here, naming the frame, view and joint of the first bad value."""
+    heatmaps = np.asarray(heatmaps)
+    if heatmaps.ndim != 5:
+        raise HeatmapError(f"{where}: expected [F, V, J, H, W] heatmaps, got shape "
+                           f"{heatmaps.shape}")
+    bad = ~np.isfinite(heatmaps)
+    if bad.any():
+        f, v, j, y, x = np.argwhere(bad)[0]
+        raise HeatmapError(f"{where}: {int(bad.sum())} NaN/inf values; first at frame index "
+                           f"{f}, view {v}, joint {j}, pixel (x={x}, y={y}); heatmaps must be "
+                           f"finite, in [0, 1]")
+
+
 def predict_batches(predict_fn, variables, heatmaps: np.ndarray, batch_size: int,
                     roots=None, valid=None) -> dict[str, np.ndarray]:
     """Runs ``predict_fn`` over [F, V, J, H, W] heatmaps in fixed-size batches.
 
     The last batch is padded by repeating the final frame, so every call has the
-    same shape (one compile).
+    same shape (one compile). Non-finite heatmaps raise ``HeatmapError``.
     """
+    check_heatmaps(heatmaps)
     frames = heatmaps.shape[0]
     outputs = []
     for start in range(0, frames, batch_size):
