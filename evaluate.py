@@ -18,7 +18,7 @@ import json
 import pathlib
 import sys
 
-from absl import app, flags
+from absl import app, flags, logging
 from ml_collections import config_flags
 
 FLAGS = flags.FLAGS
@@ -45,6 +45,9 @@ def main(argv):
 
     from vtp_jax import evaluation
     from vtp_jax.training import checkpointing, experiment
+
+    if not FLAGS["verbosity"].present:  # orbax logs every restore at INFO
+        logging.set_verbosity(logging.WARNING)
 
     ckpt = pathlib.Path(FLAGS.checkpoint)
     config = FLAGS.config

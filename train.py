@@ -23,7 +23,12 @@ def main(argv):
     del argv
     import jax
 
+    from vtp_jax.training import parallel
     from vtp_jax.training.experiment import ConfigError, train_and_evaluate
+
+    parallel.maybe_initialize_distributed()  # multi-host runs: before any other JAX call
+    if not FLAGS["verbosity"].present:  # orbax logs every save at INFO
+        logging.set_verbosity(logging.WARNING)
 
     logging.info("JAX devices: %s", jax.devices())
     try:

@@ -340,11 +340,25 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict:
 
 
 def _batch_fn(dataset, batch_size: int, num_workers: int):
-    """``batch_fn(step)``: the batch of ``step``, made ahead by a background iterator.
+    """``batch_fn(step)``: this process's rows of the global batch of ``step``.
 
-    The iterator is restarted whenever the requested step is not the next one (e.g.
-    after a resume), so batches stay a pure function of the step.
+    One process: made ahead by a background iterator, restarted whenever the requested
+    step is not the next one (e.g. after a resume), so batches stay a pure function of
+    the step. Several processes (multi-host): process p builds the samples
+    ``step * B + p * B / P + b`` of the global batch B itself.
     """
+    processes, index = jax.process_count(), jax.process_index()
+    if batch_size % processes:
+        raise ConfigError(f"config.train.batch_size={batch_size} is not divisible by the "
+                          f"{processes} processes")
+    if processes > 1:
+        local = batch_size // processes
+
+        def host_batch_fn(step):
+            first = step * batch_size + index * local
+            return pipeline.stack_samples([dataset.sample(first + b) for b in range(local)])
+
+        return host_batch_fn
     state = {"next": None, "it": None}
 
     def batch_fn(step):

@@ -170,7 +170,8 @@ def train(
         state = create_train_state(init_fn, tx, key=init_key, sharding=replicated)
     else:
         state = TrainState.from_dict(restored[0])
-        logging.info("resuming from %s at step %d", workdir, restored[1])
+        # A warning so it shows at the default (quiet) verbosity of train.py.
+        logging.warning("resuming from %s at step %d", workdir, restored[1])
     start = int(state.step)
 
     state_shardings = jax.tree.map(lambda _: replicated, abstract)

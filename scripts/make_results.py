@@ -1,0 +1,150 @@
+"""Writes RESULTS.md (and results/*.json, results/curves.png) from trained checkpoints.
+
+  .venv/bin/python scripts/make_results.py --campus pretrained/campus [--shelf pretrained/shelf] \
+      [--data-dir ../shared/data]
+
+Every number in RESULTS.md comes from ``vtp_jax.evaluation.run`` on the named data with
+the named checkpoint (the last one of its run: no selection on any test set); the
+table states the data, the 2D input and the config. Nothing here is typed by hand.
+"""
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import ml_collections  # noqa: E402
+
+REPO = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from vtp_jax import evaluation  # noqa: E402
+from vtp_jax.training import experiment  # noqa: E402
+
+
+def _load(checkpoint: pathlib.Path):
+    config = ml_collections.ConfigDict(json.loads((checkpoint / "config.json").read_text()))
+    variables, step = experiment.restore_variables(config, checkpoint)
+    return config, variables, step
+
+
+def _evaluations(name: str, checkpoint: pathlib.Path, data: pathlib.Path) -> list[dict]:
+    config, variables, step = _load(checkpoint)
+    jobs = []
+    if name == "campus":
+        jobs.append(("campus_projected", dict(
+            data_dir=data / "campus_seq1",
+            calibration=data / "calibration" / "calibration_campus.json",
+            noise=experiment.build_noise(config, force=True))))
+        jobs.append(("campus", dict(data_dir=data / "voxelpose_fixtures" / "campus")))
+    if name == "shelf":
+        jobs.append(("shelf", dict(data_dir=data / "voxelpose_fixtures" / "shelf")))
+    rows = []
+    for dataset, kwargs in jobs:
+        result = evaluation.run(config, variables, dataset, **kwargs)
+        result.update(checkpoint=str(checkpoint), checkpoint_step=step, model=name)
+        rows.append(result)
+    return rows
+
+
+def _curves(checkpoints: dict, out: pathlib.Path) -> None:
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for name, ckpt in checkpoints.items():
+        lines = [json.loads(x) for x in (ckpt / "metrics.jsonl").read_text().splitlines()]
+        evals = [x for x in lines if "eval/pcp_pooled" in x]
+        train = [x for x in lines if "pose_l1_mm" in x]
+        if evals:
+            axes[0].plot([x["step"] for x in evals], [x["eval/pcp_pooled"] for x in evals],
+                         "o-", label=f"{name}: validation PCP (pooled)")
+            axes[1].plot([x["step"] for x in evals],
+                         [x["eval/mpjpe_nearest_mm"] for x in evals], "o-",
+                         label=f"{name}: validation MPJPE")
+        if train:
+            axes[1].plot([x["step"] for x in train], [x["pose_l1_mm"] for x in train], alpha=0.4,
+                         label=f"{name}: train pose L1 (mm per coordinate)")
+    axes[0].set(xlabel="step", ylabel="PCP (%)", title="held-out synthetic validation")
+    axes[1].set(xlabel="step", ylabel="mm", title="errors")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+
+
+def _table(rows: list[dict]) -> str:
+    head = ("| model | step | data | 2D input | frames | PCP A1 | PCP A2 | PCP A3 | PCP avg | "
+            "MPJPE mm | recall@500 |")
+    lines = [head, "|" + "---|" * 11]
+    for r in rows:
+        actors = r.get("actor_pcp", [float("nan")] * 3)
+        frames = r["frames"] if isinstance(r["frames"], int) else len(r["frames"])
+        cells = [r["model"], r["checkpoint_step"], r["dataset"], r["input_2d"], frames,
+                 *(f"{a:.1f}" for a in actors[:3]), f"{r['pcp_average']:.2f}",
+                 f"{r['mpjpe_mm']:.1f}", f"{r['recall_500']:.1f}"]
+        lines.append("| " + " | ".join(map(str, cells)) + " |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--campus", type=pathlib.Path)
+    p.add_argument("--shelf", type=pathlib.Path)
+    p.add_argument("--data-dir", type=pathlib.Path,
+                   default=pathlib.Path(os.environ.get("VTP_DATA_DIR", REPO.parent / "shared"
+                                                       / "data")))
+    p.add_argument("--out", type=pathlib.Path, default=REPO / "RESULTS.md")
+    args = p.parse_args()
+    checkpoints = {k: v for k, v in (("campus", args.campus), ("shelf", args.shelf)) if v}
+    results_dir = args.out.parent / "results"
+    results_dir.mkdir(exist_ok=True)
+    rows = []
+    for name, ckpt in checkpoints.items():
+        rows += _evaluations(name, ckpt, args.data_dir)
+    for r in rows:
+        (results_dir / f"{r['model']}_{r['dataset']}.json").write_text(
+            json.dumps(r, indent=2, default=str))
+    _curves(checkpoints, results_dir / "curves.png")
+    configs = {name: json.loads((c / "config.json").read_text()) for name, c in
+               checkpoints.items()}
+    text = [
+        "# Results",
+        "",
+        "Generated by `scripts/make_results.py`; every number comes from `evaluate.py`'s",
+        "functions on the named data with the named checkpoint (the last checkpoint of its",
+        "run: no checkpoint is selected on a test set). Per-file JSON in `results/`.",
+        "",
+        _table(rows),
+        "",
+        "- **campus_projected**: the full Campus test frames (350-470, 650-750) of",
+        "  `campus_seq1`, input heatmaps rendered from the ground-truth 3D poses projected",
+        "  through `calibration_campus.json` plus the config's detector-like noise",
+        "  (\"projected GT + noise\"): not comparable with the paper's real-detection numbers.",
+        "- **campus / shelf** (fixtures): the 3-frame VoxelPose fixtures with their real",
+        "  detections (Campus: empty detection lists) as an end-to-end check, not a benchmark.",
+        "- MPJPE: actors 1-3, all 14 joints incl. the heuristic head joints, no 500 mm cut",
+        "  (`vtp_jax/metrics/pcp.py`); PCP: average of actors 1-3 from unrounded values.",
+        "",
+        "![curves](results/curves.png)",
+        "",
+        "## Configs",
+        "",
+    ]
+    for name, config in configs.items():
+        m, t, d = config["model"], config["train"], config["data"]
+        text.append(f"- **{name}**: head `{m['head_preset']}` ({m['name']}), cube "
+                    f"{config['cube']['shape']} voxels over {config['cube']['size_mm']} mm, CPN "
+                    f"grid {config['space']['cpn_shape']}, {t['steps']} steps planned at batch "
+                    f"{t['batch_size']}, lr {t['learning_rate']} ({t['schedule']}), head "
+                    f"proposals `{t['head_proposals']}`, pose source `{d['pose_source']}`, "
+                    f"detector noise {'on' if d['noise']['enabled'] else 'off'}.")
+    args.out.write_text("\n".join(text) + "\n")
+    print(args.out.read_text())
+
+
+if __name__ == "__main__":
+    main()
