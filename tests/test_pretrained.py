@@ -1,0 +1,32 @@
+"""The shipped models load with evaluate.py's machinery and reproduce their recorded
+fixture numbers exactly (evaluation is deterministic)."""
+
+import json
+import pathlib
+
+import ml_collections
+import numpy as np
+import pytest
+
+from vtp_jax import evaluation
+from vtp_jax.training import experiment
+
+
+REPO = pathlib.Path(__file__).resolve().parent.parent
+MODELS = sorted(p.parent for p in (REPO / "pretrained").glob("*/config.json"))
+
+
+@pytest.mark.parametrize("model_dir", MODELS, ids=[p.name for p in MODELS])
+def test_shipped_model_reproduces_fixture_result(model_dir, data_file):
+    name = model_dir.name
+    recorded = json.loads((REPO / "results" / f"{name}_{name}.json").read_text())
+    config = ml_collections.ConfigDict(json.loads((model_dir / "config.json").read_text()))
+    variables, step = experiment.restore_variables(config, model_dir)
+    assert step == recorded["checkpoint_step"]
+    folder = data_file(f"voxelpose_fixtures/{name}/actorsGT.mat").parent
+    result = evaluation.run(config, variables, name, data_dir=folder)
+    np.testing.assert_allclose(result["pcp_average"], recorded["pcp_average"], rtol=1e-6)
+    np.testing.assert_allclose(result["mpjpe_mm"], recorded["mpjpe_mm"], rtol=1e-5)
+    assert (model_dir / "MODEL.md").is_file()
+    size = sum(f.stat().st_size for f in model_dir.rglob("*") if f.is_file())
+    assert size < 30 * 2**20, f"{model_dir} is {size / 2**20:.1f} MiB (limit 30)"
