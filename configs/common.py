@@ -116,6 +116,36 @@ def base_config() -> ml_collections.ConfigDict:
     return c
 
 
+def synthetic_dataset_config(arg, *, dataset: str, input_wh, heatmap_wh, heads: int):
+    """Shelf / Campus: synthetic training scenes with the dataset's rig, evaluated on its
+    test frames. ``arg`` variants: (default) the released VTP config; ``paper`` (32^3,
+    2 heads, bucket 128, convs before the embedding); ``voxelpose`` (the V2V PRN
+    baseline at 64^3); ``cpu`` (CPU scale); ``pose_bank=PATH``; ``noise=0`` (no
+    detector-like 2D noise)."""
+    a = parse_arg(arg, paper=False, cpu=False, voxelpose=False, pose_bank="", noise=True)
+    c = base_config()
+    c.data.rig = dataset
+    c.data.scene = dataset
+    c.data.input_wh = tuple(input_wh)  # px
+    c.data.heatmap_wh = tuple(heatmap_wh)  # px
+    c.data.pose_source = a.pose_bank or "procedural"
+    c.data.noise.enabled = a.noise
+    c.space = ml_collections.ConfigDict(SPACES[dataset])
+    c.eval.dataset = dataset
+    c.model.head_options = ml_collections.ConfigDict({"heads": heads})
+    if a.paper:
+        c.model.head_preset = "paper"
+        c.cube.shape = (32, 32, 32)
+        c.model.head_options = ml_collections.ConfigDict()
+    if a.voxelpose:
+        c.model.name = "voxelpose"
+        c.cube.shape = (64, 64, 64)
+        c.model.head_options = ml_collections.ConfigDict()
+    if a.cpu:
+        apply_cpu_scale(c, voxelpose=a.voxelpose)
+    return c
+
+
 def apply_cpu_scale(c, *, voxelpose: bool = False) -> None:
     """Shrinks a paper-scale config to train in about an hour on 2 CPU cores: a
     40x40x12-voxel CPN grid (about 200 mm pitch on Shelf), 16^3 person cubes (133 mm

@@ -16,26 +16,6 @@ from configs import common
 
 
 def get_config(arg=None):
-    a = common.parse_arg(arg, paper=False, cpu=False, voxelpose=False, pose_bank="",
-                         noise=True)
-    c = common.base_config()
-    c.data.rig = "shelf"
-    c.data.scene = "shelf"
-    c.data.input_wh = (800, 608)  # px
-    c.data.heatmap_wh = (200, 152)  # px
-    c.data.pose_source = a.pose_bank or "procedural"
-    c.data.noise.enabled = a.noise
-    c.space = common.ml_collections.ConfigDict(common.SPACES["shelf"])
-    c.eval.dataset = "shelf"
-    c.model.head_options = common.ml_collections.ConfigDict({"heads": 4})  # Shelf: 4 heads
-    if a.paper:
-        c.model.head_preset = "paper"
-        c.cube.shape = (32, 32, 32)
-        c.model.head_options = common.ml_collections.ConfigDict()
-    if a.voxelpose:
-        c.model.name = "voxelpose"
-        c.cube.shape = (64, 64, 64)
-        c.model.head_options = common.ml_collections.ConfigDict()
-    if a.cpu:
-        common.apply_cpu_scale(c, voxelpose=a.voxelpose)
-    return c
+    return common.synthetic_dataset_config(
+        arg, dataset="shelf", input_wh=(800, 608), heatmap_wh=(200, 152),  # px
+        heads=4)  # released VTP: 4 heads on Shelf
