@@ -47,7 +47,8 @@ def _evaluations(name: str, checkpoint: pathlib.Path, data: pathlib.Path) -> lis
     rows = []
     for dataset, kwargs in jobs:
         result = evaluation.run(config, variables, dataset, **kwargs)
-        result.update(checkpoint=str(checkpoint), checkpoint_step=step, model=name)
+        result.update(checkpoint=str(checkpoint), checkpoint_step=step, model=name,
+                      evaluation=dataset)
         rows.append(result)
     return rows
 
@@ -83,7 +84,7 @@ def _table(rows: list[dict]) -> str:
     for r in rows:
         actors = r.get("actor_pcp", [float("nan")] * 3)
         frames = r["frames"] if isinstance(r["frames"], int) else len(r["frames"])
-        cells = [r["model"], r["checkpoint_step"], r["dataset"], r["input_2d"], frames,
+        cells = [r["model"], r["checkpoint_step"], r["evaluation"], r["input_2d"], frames,
                  *(f"{a:.1f}" for a in actors[:3]), f"{r['pcp_average']:.2f}",
                  f"{r['mpjpe_mm']:.1f}", f"{r['recall_500']:.1f}"]
         lines.append("| " + " | ".join(map(str, cells)) + " |")
@@ -106,7 +107,7 @@ def main() -> None:
     for name, ckpt in checkpoints.items():
         rows += _evaluations(name, ckpt, args.data_dir)
     for r in rows:
-        (results_dir / f"{r['model']}_{r['dataset']}.json").write_text(
+        (results_dir / f"{r['model']}_{r['evaluation']}.json").write_text(
             json.dumps(r, indent=2, default=str))
     _curves(checkpoints, results_dir / "curves.png")
     configs = {name: json.loads((c / "config.json").read_text()) for name, c in
