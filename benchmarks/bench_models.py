@@ -14,13 +14,13 @@ cube is listed as "prn@<preset>" for comparison.
 
 import argparse
 import json
-import statistics
 import time
 
 import jax
 import jax.numpy as jnp
 import optax
 
+import _timing  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 from vtp_jax.geometry.voxels import VoxelGrid
 from vtp_jax.losses import pose_l1_loss
 from vtp_jax.models.layers import count_params
@@ -39,13 +39,9 @@ def _peak_mb(compiled) -> float:
 
 
 def _time(fn, args, repeats):
-    jax.block_until_ready(fn(*args))  # warm-up
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    """Median seconds of ``repeats`` calls after one warm-up (``_timing.time_runs``)."""
+    call = lambda: jax.block_until_ready(fn(*args))  # noqa: E731
+    return _timing.median(_timing.time_runs(call, runs=repeats, warmup=1))
 
 
 def bench(name, head, cube_shape, num_joints, proposals, repeats):
