@@ -62,6 +62,10 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.input_wh = (800, 608)  # network input, px
     c.data.heatmap_wh = (200, 152)  # heatmap, px (stride 4)
     c.data.num_joints = 17
+    # Joints of the synthetic targets and heatmaps: "coco17" (the pose bank's) or
+    # "panoptic15" (CMU Panoptic's 15, built from COCO-17 after placement; root = body
+    # centre; vtp_jax/skeletons.py). num_joints must match (17 / 15).
+    c.data.joint_layout = "coco17"
     c.data.max_people = 10  # P_max (padded persons)
     c.data.num_people = ()  # (lo, hi) people per synthetic scene; () = the preset's
     c.data.num_workers = 1  # data threads ahead of the train step
@@ -106,6 +110,12 @@ def base_config() -> ml_collections.ConfigDict:
     c.train.log_every = 100
     c.train.eval_every = 5000
     c.train.max_consecutive_skips = 10
+    # Warm start (vtp_jax/training/warm_start.py): a run directory whose latest checkpoint
+    # initialises ``init_modules`` (top-level modules, e.g. ("cpn",); () = all) of a fresh
+    # run; ``freeze`` modules get no gradient, no update and keep their BN statistics.
+    c.train.init_from = ""
+    c.train.init_modules = ()
+    c.train.freeze = ()
 
     c.eval = ml_collections.ConfigDict()
     c.eval.dataset = "synthetic"  # "synthetic" | "shelf" | "campus"
@@ -121,8 +131,10 @@ def synthetic_dataset_config(arg, *, dataset: str, input_wh, heatmap_wh, heads: 
     test frames. ``arg`` variants: (default) the released VTP config; ``paper`` (32^3,
     2 heads, bucket 128, convs before the embedding); ``voxelpose`` (the V2V PRN
     baseline at 64^3); ``cpu`` (CPU scale); ``pose_bank=PATH``; ``noise=0`` (no
-    detector-like 2D noise)."""
-    a = parse_arg(arg, paper=False, cpu=False, voxelpose=False, pose_bank="", noise=True)
+    detector-like 2D noise); ``init_from=RUN_DIR`` (fine-tune every module from another
+    run, e.g. a model of another rig: fresh optimiser and a shorter fine-tuning schedule)."""
+    a = parse_arg(arg, paper=False, cpu=False, voxelpose=False, pose_bank="", noise=True,
+                  init_from="")
     c = base_config()
     c.data.rig = dataset
     c.data.scene = dataset
@@ -143,6 +155,14 @@ def synthetic_dataset_config(arg, *, dataset: str, input_wh, heatmap_wh, heads: 
         c.model.head_options = ml_collections.ConfigDict()
     if a.cpu:
         apply_cpu_scale(c, voxelpose=a.voxelpose)
+    if a.init_from:
+        # Fine-tuning schedule: the source model already detects and localises people;
+        # a lower peak and a short warm-up adapt it to the new rig without undoing that.
+        c.train.init_from = a.init_from
+        c.train.steps = 1200 if a.cpu else 30_000
+        c.train.learning_rate = 2e-4 if a.cpu else 5e-5
+        c.train.schedule = "warmup_cosine"
+        c.train.warmup_steps = 50 if a.cpu else 500
     return c
 
 

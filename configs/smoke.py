@@ -1,7 +1,8 @@
 """A tiny CPU config for tests: a 16x16x8 capture grid, an 8^3 cube, P_max 3, two
 steps. ``dataset`` picks the rig and image sizes: ``builtin`` (2 built-in cameras,
-synthetic only), ``shelf``, ``campus`` or ``panoptic`` (15 joints, GT roots), so the
-evaluation paths on the real data can be run end to end.
+synthetic only), ``shelf``, ``campus`` or ``panoptic`` (15 joints, GT roots, synthetic
+scenes in the Panoptic layout), so the evaluation paths on the real data can be run end
+to end.
 
   python train.py --config configs/smoke.py --workdir /tmp/smoke
   python train.py --config configs/smoke.py:dataset=shelf --workdir /tmp/smoke_shelf
@@ -48,6 +49,7 @@ def get_config(arg=None):
     c.model.max_proposals = 3
     if a.dataset == "panoptic":
         c.data.num_joints = 15
+        c.data.joint_layout = "panoptic15"  # trains on 15-joint synthetic scenes
         c.model.use_gt_roots = True
     c.train.steps = a.steps
     c.train.head_proposals = "gt_snapped"

@@ -1,7 +1,7 @@
 """Writes RESULTS.md (and results/*.json, results/curves.png) from trained checkpoints.
 
-  .venv/bin/python scripts/make_results.py --campus pretrained/campus [--shelf pretrained/shelf] \
-      [--data-dir ../shared/data]
+  .venv/bin/python scripts/make_results.py --campus pretrained/campus --shelf pretrained/shelf \
+      [--panoptic runs/panoptic_cpu] [--data-dir ../shared/data]
 
 Every number in RESULTS.md comes from ``vtp_jax.evaluation.run`` on the named data with
 the named checkpoint (the last one of its run: no selection on any test set); the
@@ -44,6 +44,8 @@ def _evaluations(name: str, checkpoint: pathlib.Path, data: pathlib.Path) -> lis
         jobs.append(("campus", dict(data_dir=data / "voxelpose_fixtures" / "campus")))
     if name == "shelf":
         jobs.append(("shelf", dict(data_dir=data / "voxelpose_fixtures" / "shelf")))
+    if name == "panoptic":
+        jobs.append(("panoptic", dict(data_dir=data / "panoptic")))
     rows = []
     for dataset, kwargs in jobs:
         result = evaluation.run(config, variables, dataset, **kwargs)
@@ -59,16 +61,21 @@ def _curves(checkpoints: dict, out: pathlib.Path) -> None:
         lines = [json.loads(x) for x in (ckpt / "metrics.jsonl").read_text().splitlines()]
         evals = [x for x in lines if "eval/pcp_pooled" in x]
         train = [x for x in lines if "pose_l1_mm" in x]
-        if evals:
+        if evals and all(x["eval/pcp_pooled"] == x["eval/pcp_pooled"] for x in evals):
             axes[0].plot([x["step"] for x in evals], [x["eval/pcp_pooled"] for x in evals],
                          "o-", label=f"{name}: validation PCP (pooled)")
             axes[1].plot([x["step"] for x in evals],
                          [x["eval/mpjpe_nearest_mm"] for x in evals], "o-",
                          label=f"{name}: validation MPJPE")
+        elif evals:  # 15-joint models: no 14-joint PCP; AP@150 and MPJPE@500 instead
+            axes[0].plot([x["step"] for x in evals], [x["eval/ap_150"] for x in evals],
+                         "s--", label=f"{name}: validation AP@150")
+            axes[1].plot([x["step"] for x in evals], [x["eval/mpjpe_500_mm"] for x in evals],
+                         "s--", label=f"{name}: validation MPJPE@500")
         if train:
             axes[1].plot([x["step"] for x in train], [x["pose_l1_mm"] for x in train], alpha=0.4,
                          label=f"{name}: train pose L1 (mm per coordinate)")
-    axes[0].set(xlabel="step", ylabel="PCP (%)", title="held-out synthetic validation")
+    axes[0].set(xlabel="step", ylabel="PCP / AP (%)", title="held-out synthetic validation")
     axes[1].set(xlabel="step", ylabel="mm", title="errors")
     for ax in axes:
         ax.grid(alpha=0.3)
@@ -91,16 +98,89 @@ def _table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _panoptic_table(rows: list[dict]) -> list[str]:
+    rows = [r for r in rows if r["evaluation"] == "panoptic"]
+    if not rows:
+        return []
+    ks = (25, 50, 75, 100, 125, 150)
+    lines = ["| model | step | data | 2D input | roots | frames | "
+             + " | ".join(f"AP@{k}" for k in ks) + " | mAP | recall@500 | MPJPE@500 mm |",
+             "|" + "---|" * (len(ks) + 9)]
+    for r in rows:
+        cells = [r["model"], r["checkpoint_step"], "Panoptic sample (160906_band1/2)",
+                 r["input_2d"], "GT" if r["use_gt_roots"] else "CPN", r["frames"],
+                 *(f"{r[f'ap_{k}']:.1f}" for k in ks), f"{r['mean_ap']:.1f}",
+                 f"{r['recall_500']:.1f}", f"{r['mpjpe_500_mm']:.1f}"]
+        lines.append("| " + " | ".join(map(str, cells)) + " |")
+    return ["## CMU Panoptic (protocol check)", "", *lines, "",
+            "Heatmaps rendered from the GT joints projected into the five HD cameras, no "
+            "noise (a check of the 3D stages and of the AP protocol, PROTOCOLS.md 5.4, not "
+            "the paper's image-based setting); the model never saw a Panoptic pose (it "
+            "trains on synthetic scenes of mocap poses converted to the 15 Panoptic joints).",
+            ""]
+
+
+def _ablation_table(path: pathlib.Path) -> list[str]:
+    """The ablation section from ``scripts/ablations.py``'s JSON (one row per variant;
+    mean over seeds, the per-seed values in brackets where there are several)."""
+    from configs import campus_ablation
+
+    runs = json.loads(path.read_text())
+    by_variant = {}
+    for r in runs.values():
+        by_variant.setdefault(r["variant"], []).append(r)
+    if not by_variant:
+        return []
+    first = next(iter(runs.values()))
+    steps = sorted({r["checkpoint_step"] for r in runs.values()})
+
+    def cell(values, fmt):
+        mean = sum(values) / len(values)
+        if len(values) == 1:
+            return format(mean, fmt)
+        return f"{format(mean, fmt)} ({', '.join(format(v, fmt) for v in values)})"
+
+    lines = [
+        "## Ablations (CPU scale, Campus, projected GT + noise)",
+        "",
+        f"`scripts/ablations.py` with `configs/campus_ablation.py`: every variant trains only "
+        f"its pose head for {'/'.join(map(str, steps))} steps (batch 1, 1-3 people per "
+        f"synthetic Campus scene, detector-like noise on) on one shared CPN taken from "
+        f"`{first['cpn_from']}` (step {first['cpn_from_step']}) and frozen, then is "
+        "evaluated once (last checkpoint) on the 222 Campus test frames with projected GT + "
+        "noise. Values with several seeds: mean (seed 0, seed 1, ...); the seed changes the "
+        "head initialisation and the synthetic scene stream. A short fixed budget measures "
+        "how fast a head learns as much as what it can reach: not the paper's converged "
+        "numbers.",
+        "",
+        "| variant | head | head params | seeds | PCP avg | MPJPE mm | recall@500 | train steps/s |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    order = [v for v in campus_ablation.VARIANTS if v in by_variant]
+    for variant in order:
+        rs = sorted(by_variant[variant], key=lambda r: r["seed"])
+        rate = [r["train_steps_per_sec"] or float("nan") for r in rs]
+        lines.append("| " + " | ".join(map(str, [
+            variant, rs[0]["description"], f"{rs[0]['head_params']:,}", len(rs),
+            cell([r["pcp_average"] for r in rs], ".2f"), cell([r["mpjpe_mm"] for r in rs], ".1f"),
+            cell([r["recall_500"] for r in rs], ".1f"), f"{sum(rate) / len(rate):.2f}"])) + " |")
+    return lines + [""]
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--campus", type=pathlib.Path)
     p.add_argument("--shelf", type=pathlib.Path)
+    p.add_argument("--panoptic", type=pathlib.Path)
     p.add_argument("--data-dir", type=pathlib.Path,
                    default=pathlib.Path(os.environ.get("VTP_DATA_DIR", REPO.parent / "shared"
                                                        / "data")))
+    p.add_argument("--ablations", type=pathlib.Path, default=REPO / "results" / "ablations.json",
+                   help="scripts/ablations.py output (skipped when missing)")
     p.add_argument("--out", type=pathlib.Path, default=REPO / "RESULTS.md")
     args = p.parse_args()
-    checkpoints = {k: v for k, v in (("campus", args.campus), ("shelf", args.shelf)) if v}
+    checkpoints = {k: v for k, v in (("campus", args.campus), ("shelf", args.shelf),
+                                     ("panoptic", args.panoptic)) if v}
     results_dir = args.out.parent / "results"
     results_dir.mkdir(exist_ok=True)
     rows = []
@@ -119,7 +199,7 @@ def main() -> None:
         "functions on the named data with the named checkpoint (the last checkpoint of its",
         "run: no checkpoint is selected on a test set). Per-file JSON in `results/`.",
         "",
-        _table(rows),
+        _table([r for r in rows if r["evaluation"] != "panoptic"]),
         "",
         "- **campus_projected**: the full Campus test frames (350-470, 650-750) of",
         "  `campus_seq1`, input heatmaps rendered from the ground-truth 3D poses projected",
@@ -132,6 +212,8 @@ def main() -> None:
         "",
         "![curves](results/curves.png)",
         "",
+        *_panoptic_table(rows),
+        *(_ablation_table(args.ablations) if args.ablations.exists() else []),
         "## Configs",
         "",
     ]

@@ -80,3 +80,35 @@ def data_file(data_dir):
         return path
 
     return _get
+
+
+@pytest.fixture
+def check_heatmap_peaks():
+    """``check(cameras, sample, io) -> checks``: for person 0 of a noise-free synthetic
+    sample, every joint visible in a view peaks (amplitude 1) within a pixel of its
+    projection, and every joint it does not see is blank. Returns the visible
+    (view, joint) pairs checked."""
+    import numpy as np
+
+    from vtp_jax.data import heatmaps as hm
+    from vtp_jax.data import rigs, synthetic
+
+    def check(cameras, sample, io) -> list[tuple[int, int]]:
+        joints = sample["joints_mm"][:1].astype(np.float64)
+        uv, front = rigs.project_points_np(cameras, joints)
+        vis2d = synthetic.visibility_2d(cameras, uv, front, io["input_wh"])
+        hm_w, hm_h = io["heatmap_wh"]
+        checked = []
+        for v in range(vis2d.shape[0]):
+            wh = np.asarray(cameras.image_wh)[v]
+            uv_hm = hm.image_to_heatmap_np(uv[v, 0], wh, **io)
+            for j in np.flatnonzero(vis2d[v, 0] & sample["joints_vis"][0]):
+                row, col = np.unravel_index(np.argmax(sample["heatmaps"][v, j]), (hm_h, hm_w))
+                assert abs(col - uv_hm[j, 0]) <= 1.0 and abs(row - uv_hm[j, 1]) <= 1.0
+                assert sample["heatmaps"][v, j].max() == pytest.approx(1.0)
+                checked.append((v, int(j)))
+            for j in np.flatnonzero(~vis2d[v, 0]):
+                assert sample["heatmaps"][v, j].max() == 0.0
+        return checked
+
+    return check

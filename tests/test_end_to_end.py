@@ -121,3 +121,23 @@ def test_evaluate_cli_missing_checkpoint_is_clear(tmp_path):
     assert proc.returncode != 0
     assert "no checkpoint found" in proc.stderr and str(tmp_path) in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_warm_start_with_frozen_cpn_trains_only_the_head(trained, tmp_path):
+    """A head-only run on a frozen CPN taken from another run (scripts/ablations.py)."""
+    source = trained[1]
+    config = smoke.get_config("steps=2")
+    config.train.init_from = str(source)
+    config.train.init_modules = ("cpn",)
+    config.train.freeze = ("cpn",)
+    experiment.train_and_evaluate(config, tmp_path / "head_only")
+    after, step = experiment.restore_variables(config, tmp_path / "head_only")
+    before = _variables(trained)
+    assert step == 2
+    for collection in ("params", "batch_stats"):
+        for x, y in zip(jax.tree.leaves(after[collection]["cpn"]),
+                        jax.tree.leaves(before[collection]["cpn"])):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # The head was initialised fresh (not copied) and then trained.
+    assert any(not np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(
+        jax.tree.leaves(after["params"]["head"]), jax.tree.leaves(before["params"]["head"])))

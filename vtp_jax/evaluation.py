@@ -1,8 +1,8 @@
 """Evaluation: run the jitted predict step over a dataset and score it.
 
 * ``SyntheticValidation``: held-out synthetic scenes (``config.data.val_seed``,
-  never the test set) scored with Panoptic-style AP / MPJPE over the 17 joints and
-  a pooled PCP (campus head rule); used during training and by the demo.
+  never the test set) scored with Panoptic-style AP / MPJPE over the J joints and
+  (COCO-17) a pooled PCP (campus head rule); used during training and by the demo.
 * ``evaluate_release``: Shelf / Campus in the VoxelPose release layout (real 2D
   detections rendered to heatmaps), PCP3D per actor as PROTOCOLS.md 5.1.
 
@@ -70,16 +70,23 @@ def predict_batches(predict_fn, variables, heatmaps: np.ndarray, batch_size: int
 
 
 def score_poses(out: dict, joints_mm, joints_vis, person_valid) -> dict:
-    """AP / MPJPE (17 joints) and pooled PCP (14 joints) of predictions vs GT people."""
+    """AP / MPJPE (all J joints) and pooled PCP (14 joints) of predictions vs GT people.
+
+    PCP needs the COCO-17 -> 14-joint head rule: for another layout (Panoptic-15)
+    ``pcp_pooled`` and ``mpjpe_nearest_mm`` are NaN.
+    """
     ap = panoptic_ap.panoptic_metrics(out["joints_mm"], out["valid"].astype(bool),
                                       out["scores"], joints_mm, person_valid.astype(bool),
                                       joints_vis.astype(bool))
+    result = {k: float(v) for k, v in ap.items()}
+    if np.shape(joints_mm)[-2] != 17:
+        result.update(pcp_pooled=float("nan"), mpjpe_nearest_mm=float("nan"))
+        return result
     rec = pcp.match_and_score(coco17_to_joints14(out["joints_mm"], "campus"),
                               out["valid"].astype(bool),
                               coco17_to_joints14(joints_mm, "campus"), person_valid.astype(bool))
     present = rec["present"]
     matched_err = rec["match_error_mm"][present]
-    result = {k: float(v) for k, v in ap.items()}
     result["pcp_pooled"] = float(100.0 * rec["part_correct"][present].mean()) if present.any() \
         else float("nan")
     result["mpjpe_nearest_mm"] = float(np.mean(matched_err)) if matched_err.size else float("nan")
@@ -92,6 +99,8 @@ class SyntheticValidation:
     def __init__(self, config, cameras, bank):
         self.cameras = cameras
         self.batch_size = int(config.eval.batch_size)
+        # A GT-root model (the released Panoptic protocol) is fed the scenes' roots.
+        self.use_gt_roots = bool(config.model.use_gt_roots)
         dataset = experiment.build_dataset(config, cameras, bank, seed=int(config.data.val_seed))
         self.samples = pipeline.stack_samples(
             [dataset.sample(i) for i in range(int(config.data.val_samples))])
@@ -101,7 +110,9 @@ class SyntheticValidation:
         if model not in self._predict:
             self._predict[model] = experiment.make_predict_fn(model, self.cameras)
         s = self.samples
-        out = predict_batches(self._predict[model], variables, s["heatmaps"], self.batch_size)
+        roots = (s["roots_mm"], s["person_valid"]) if self.use_gt_roots else ()
+        out = predict_batches(self._predict[model], variables, s["heatmaps"], self.batch_size,
+                              *roots)
         result = score_poses(out, s["joints_mm"], s["joints_vis"], s["person_valid"])
         result["frames"] = int(s["heatmaps"].shape[0])
         return result
@@ -287,6 +298,7 @@ def evaluate_campus_projected(config, variables, *, seq_dir, calibration, frames
     from vtp_jax.data.campus_json import read_campus_3d
     from vtp_jax.data.shelf_campus import TEST_FRAMES
     from vtp_jax.geometry.cameras import stack_cameras
+    from vtp_jax.metrics.joints14 import joints14_to_coco17
 
     seq_dir = pathlib.Path(seq_dir)
     joints14, present, _ = read_campus_3d(seq_dir / "annotation_3d.json")
@@ -294,7 +306,7 @@ def evaluate_campus_projected(config, variables, *, seq_dir, calibration, frames
     cameras = stack_cameras(list(cam_dict.values()))
     frame_ids = [f for f in (frames or TEST_FRAMES["campus"]) if f < joints14.shape[0]]
     rng = np.random.default_rng(seed)
-    coco = _joints14_to_coco17(joints14)  # [F, A, 17, 3] for rendering only
+    coco = joints14_to_coco17(joints14)  # [F, A, 17, 3] for rendering only
     heatmaps = []
     for f in frame_ids:
         people = np.flatnonzero(present[f])
@@ -317,22 +329,6 @@ def evaluate_campus_projected(config, variables, *, seq_dir, calibration, frames
         return result, _predictions(config, out, frame_ids, cam_dict, joints14[frame_ids],
                                     present[frame_ids])
     return result
-
-
-def _joints14_to_coco17(joints14: np.ndarray) -> np.ndarray:
-    """Approximate COCO-17 from the 14-joint GT, only to render input heatmaps: the body
-    joints map one to one; nose, eyes and ears are placed on the head segment (between
-    bottom-head and top-head), since the 14-joint GT has no face keypoints."""
-    from vtp_jax.metrics.joints14 import COCO17_TO_JOINTS14
-
-    out = np.zeros(joints14.shape[:-2] + (17, 3), np.float32)
-    for j14, c17 in enumerate(COCO17_TO_JOINTS14):
-        out[..., c17, :] = joints14[..., j14, :]
-    neck, top = joints14[..., 12, :], joints14[..., 13, :]
-    head = neck + 0.5 * (top - neck)
-    for c17 in range(5):
-        out[..., c17, :] = head
-    return out
 
 
 DATASETS = ("synthetic", "shelf", "campus", "campus_projected", "panoptic")

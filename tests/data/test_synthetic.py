@@ -5,7 +5,6 @@ import dataclasses
 import numpy as np
 import pytest
 
-from vtp_jax.data import heatmaps as hm
 from vtp_jax.data import rigs, synthetic
 from vtp_jax.data.calibration import load_calibration
 from vtp_jax.data.detector_noise import DetectorNoise
@@ -128,6 +127,22 @@ def test_inside_space_switch(shelf_cams):
         assert np.all(pts >= lo - 1e-3) and np.all(pts <= hi + 1e-3)
 
 
+def test_inside_space_xy_only_keeps_people_taller_than_the_space(shelf_cams):
+    # A 1.2 m high space (z 0..1200): with the z check (3 axes) nobody whose visible
+    # joints reach above it can be placed; with x, y only (the generic preset) people are.
+    low = rigs.SHELF_SPACE.with_center((450.0, -320.0, 600.0))
+    low = type(low)(low.center_mm, (low.size_mm[0], low.size_mm[1], 1200.0), low.shape)
+    config = dataclasses.replace(synthetic.SHELF_SCENE, require_inside_space=True)
+    counts = {}
+    for axes in (2, 3):
+        cfg = dataclasses.replace(config, inside_space_axes=axes)
+        counts[axes] = [int(_sample(shelf_cams, cfg, low, i)["person_valid"].sum())
+                        for i in range(6)]
+    assert sum(counts[3]) == 0 and min(counts[2]) >= 1
+    with pytest.raises(synthetic.SyntheticError, match="inside_space_axes"):
+        dataclasses.replace(config, inside_space_axes=1)
+
+
 def test_truncation_stops_the_scene(shelf_cams):
     # A 1 mm box: everyone overlaps the first person, so only one can be placed.
     config = dataclasses.replace(synthetic.SHELF_SCENE, num_people=(5, 5), box_x_mm=(0.0, 1.0),
@@ -141,24 +156,12 @@ def _exact(config):
                                person_dropout=0.0)
 
 
-def test_heatmap_peaks_at_projected_joints(shelf_cams):
+def test_heatmap_peaks_at_projected_joints(shelf_cams, check_heatmap_peaks):
     config = _exact(synthetic.SHELF_SCENE)
     checked = 0
     for index in range(4):
         s = _sample(shelf_cams, config, rigs.SHELF_SPACE, index)
-        joints = s["joints_mm"][:1].astype(np.float64)
-        uv, front = rigs.project_points_np(shelf_cams, joints)
-        vis2d = synthetic.visibility_2d(shelf_cams, uv, front, SHELF_IO["input_wh"])
-        for v in range(5):
-            wh = np.asarray(shelf_cams.image_wh)[v]
-            uv_hm = hm.image_to_heatmap_np(uv[v, 0], wh, **SHELF_IO)
-            for j in np.flatnonzero(vis2d[v, 0] & s["joints_vis"][0]):
-                row, col = np.unravel_index(np.argmax(s["heatmaps"][v, j]), (152, 200))
-                assert abs(col - uv_hm[j, 0]) <= 1.0 and abs(row - uv_hm[j, 1]) <= 1.0
-                assert s["heatmaps"][v, j].max() == pytest.approx(1.0)
-                checked += 1
-            for j in np.flatnonzero(~vis2d[v, 0]):
-                assert s["heatmaps"][v, j].max() == 0.0
+        checked += len(check_heatmap_peaks(shelf_cams, s, SHELF_IO))
     assert checked > 100
 
 
@@ -201,13 +204,14 @@ def test_generic_preset_with_default_rig():
     space = rigs.space_for_rig(cams)
     config = synthetic.generic_scene_config(cams)
     assert config.min_views == 2 and config.require_inside_space
-    lo = np.asarray(space.center_mm) - np.asarray(space.size_mm) / 2
-    hi = np.asarray(space.center_mm) + np.asarray(space.size_mm) / 2
+    assert config.inside_space_axes == 2  # people may reach above the space
+    lo = (np.asarray(space.center_mm) - np.asarray(space.size_mm) / 2)[:2]
+    hi = (np.asarray(space.center_mm) + np.asarray(space.size_mm) / 2)[:2]
     for index in range(4):
         s = _sample(cams, config, space, index, io=dict(input_wh=(800, 608),
                                                         heatmap_wh=(200, 152)))
         valid = s["person_valid"]
-        pts = s["joints_mm"][valid][s["joints_vis"][valid]]
+        pts = s["joints_mm"][valid][s["joints_vis"][valid]][:, :2]
         assert np.all(pts >= lo - 1e-3) and np.all(pts <= hi + 1e-3)
         centres = s["roots_mm"][valid].astype(np.float64).copy()
         centres[:, 2] = 1000.0

@@ -118,3 +118,30 @@ def test_bad_inputs_raise():
         coco17_to_joints14(np.zeros((15, 3)))
     with pytest.raises(MetricsInputError, match="dataset must be one of"):
         coco17_to_joints14(np.zeros((17, 3)), dataset="panoptic")
+
+
+@pytest.mark.parametrize("dataset", ["shelf", "campus"])
+def test_joints14_to_coco17_places_a_plausible_face_on_real_gt(data_file, dataset):
+    actors = _load_actors(data_file(f"voxelpose_fixtures/{dataset}/actorsGT.mat"))
+    poses = np.stack([p for frames in actors for p in frames if p is not None]) * 1000.0
+    coco = joints14.joints14_to_coco17(poses[None])[0]  # leading axes are kept
+    assert coco.shape == (len(poses), 17, 3) and coco.dtype == np.float32
+    np.testing.assert_allclose(coco17_to_joints14(coco, dataset)[:, :12], poses[:, :12],
+                               atol=1e-3)
+    bottom, top = poses[:, 12], poses[:, 13]
+    up = (top - bottom) / np.linalg.norm(top - bottom, axis=-1, keepdims=True)
+    pivot = top - 120.0 * up
+    ears = coco[:, 3:5]
+    np.testing.assert_allclose(np.linalg.norm(ears[:, 0] - ears[:, 1], axis=-1), 144.0,
+                               rtol=1e-4)  # head breadth of the face model
+    np.testing.assert_allclose(ears.mean(axis=1), pivot + 25.0 * up, atol=1e-2)
+    # The person's left ear is on the side of the left shoulder (joint 9 vs 8).
+    lateral = poses[:, 9] - poses[:, 8]
+    assert np.all(np.sum((ears[:, 0] - ears[:, 1]) * lateral, axis=-1) > 0)
+    # The nose is in front: on the side the face points to, off the up axis.
+    assert np.all(np.linalg.norm(np.cross(coco[:, 0] - pivot, up), axis=-1) > 90.0)
+
+
+def test_joints14_to_coco17_bad_shape():
+    with pytest.raises(MetricsInputError, match=r"\[\.\.\., 14, 3\].*\(2, 15, 3\)"):
+        joints14.joints14_to_coco17(np.zeros((2, 15, 3)))

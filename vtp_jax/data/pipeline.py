@@ -44,6 +44,8 @@ class SyntheticDataset:
       noise: optional ``DetectorNoise`` (None: the reference's exact projections).
       seed: dataset seed.
       epoch_length: nominal samples per epoch (3000 in the reference).
+      joint_layout: "coco17" (the bank's joints) or "panoptic15" (15 Panoptic joints,
+        root = body centre); see ``synthetic.synthetic_sample``.
     """
 
     bank: PoseBank
@@ -56,8 +58,12 @@ class SyntheticDataset:
     noise: DetectorNoise | None = None
     seed: int = 0
     epoch_length: int = 3000
+    joint_layout: str = "coco17"
 
     def __post_init__(self):
+        if self.joint_layout not in synthetic.JOINT_LAYOUTS:
+            raise PipelineError(f"SyntheticDataset.joint_layout must be one of "
+                                f"{synthetic.JOINT_LAYOUTS}, got {self.joint_layout!r}")
         object.__setattr__(self, "input_wh", tuple(int(x) for x in self.input_wh))
         object.__setattr__(self, "heatmap_wh", tuple(int(x) for x in self.heatmap_wh))
         if len(self.input_wh) != 2 or len(self.heatmap_wh) != 2 or \
@@ -88,7 +94,8 @@ class SyntheticDataset:
         return synthetic.synthetic_sample(
             self.seed, index, bank=self.bank, cameras=self.cameras, config=self.scene_config,
             capture_grid=self.capture_grid, input_wh=self.input_wh,
-            heatmap_wh=self.heatmap_wh, max_people=self.max_people, noise=self.noise)
+            heatmap_wh=self.heatmap_wh, max_people=self.max_people, noise=self.noise,
+            joint_layout=self.joint_layout)
 
 
 def stack_samples(samples: Sequence[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:

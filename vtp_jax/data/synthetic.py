@@ -16,17 +16,22 @@ index))`` so any sample can be rebuilt alone:
    (Faster VoxelPose) all visible joints lie inside the capture space. Up to 100
    centres (same rotation); on failure the scene stops at the people placed so
    far (with the ``break`` the reference lacks).
-4. Per view: project, 2D visibility = 3D vis AND in front AND inside the image
+4. Joint layout (``joint_layout``): "coco17" keeps the bank's joints; "panoptic15"
+   converts the placed people to the 15 Panoptic joints
+   (``skeletons.panoptic15_from_coco17``). Placement above always works on COCO-17.
+5. Per view: project, 2D visibility = 3D vis AND in front AND inside the image
    (0 <= u <= W - 1, 0 <= v <= H - 1) AND inside the letterboxed input image;
    amplitude augmentation and person dropout of the preset; optional
-   ``DetectorNoise``; render the J = 17 input heatmaps.
-5. Targets: roots (mid-hip), the CPN root target on the capture grid, padding to
-   P_max with masks.
+   ``DetectorNoise`` (limb ids of the layout; false positives converted too); render
+   the J input heatmaps (17 or 15).
+6. Targets: roots (COCO-17: mid-hip; Panoptic-15: joint 2, the body centre, as
+   ``evaluation.evaluate_panoptic`` uses), the CPN root target on the capture grid,
+   padding to P_max with masks.
 
 Sample schema (a dict of numpy arrays; the cameras are a dataset constant):
   heatmaps     [V, J, H, W] float32  input heatmaps in [0, 1].
-  roots_mm     [P, 3] float32        mid-hip roots, world mm (0 in padded slots).
-  joints_mm    [P, J, 3] float32     COCO-17 joints, world mm (0 in padded slots).
+  roots_mm     [P, 3] float32        roots of the layout, world mm (0 in padded slots).
+  joints_mm    [P, J, 3] float32     joints of the layout, world mm (0 in padded slots).
   joints_vis   [P, J] bool           3D visibility from the bank (loss weights).
   person_valid [P] bool              real people (the first ``num_people`` slots).
   cpn_target   [X, Y, Z] float32     CPN root target on the capture grid.
@@ -43,6 +48,7 @@ import dataclasses
 
 import numpy as np
 
+from vtp_jax import skeletons
 from vtp_jax.data import heatmaps as hm
 from vtp_jax.data import rigs
 from vtp_jax.data.detector_noise import DetectorNoise
@@ -52,6 +58,13 @@ from vtp_jax.geometry.voxels import VoxelGrid
 
 
 ROOT_JOINTS = (11, 12)  # COCO left/right hip: the root is their mean.
+JOINT_LAYOUTS = tuple(skeletons.JOINT_LAYOUTS)
+# Panoptic-15 amplitudes are drawn as COCO-17 ones and gathered from these COCO ids:
+# shared joints keep their COCO rule; neck and body centre take the independent draws
+# of the eyes (1, 2), which get the "other" rule in every variant, as joints that are
+# not elbows, wrists, knees or ankles should.
+_PANOPTIC15_AMPLITUDE_FROM_COCO17 = tuple(
+    c if c >= 0 else {0: 1, 2: 2}[j] for j, c in enumerate(skeletons.PANOPTIC15_FROM_COCO17))
 
 
 class SyntheticError(ValueError):
@@ -75,6 +88,11 @@ class SceneConfig:
       centre_height_mm: height of the checked point, mm.
       require_inside_space: all visible joints inside the capture space (Faster
         VoxelPose's check).
+      inside_space_axes: the axes that check applies to: 3 (x, y, z: the reference) or
+        2 (x, y only). The generic preset uses 2: the capture space is often only 2 m
+        high (Panoptic: z up to 1.8 m) and a person with raised hands above it is still
+        a person the CPN (root inside) and the 2 m head cube (around the root) handle;
+        with 3, such poses were rejected and a scene whose first person failed was empty.
       max_tries: centres tried per person before the scene is truncated.
       amplitude_variant: "shelf", "campus" or None (no amplitude augmentation).
       person_dropout: probability of leaving a person out of one view's heatmaps.
@@ -91,6 +109,7 @@ class SceneConfig:
     view_margin_px: float = 10.0
     centre_height_mm: float = 1000.0
     require_inside_space: bool = False
+    inside_space_axes: int = 3
     max_tries: int = 100
     amplitude_variant: str | None = "shelf"
     person_dropout: float = 0.0
@@ -111,6 +130,9 @@ class SceneConfig:
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise SyntheticError(f"SceneConfig.{name}: expected a probability, got "
                                      f"{getattr(self, name)}")
+        if self.inside_space_axes not in (2, 3):
+            raise SyntheticError(f"SceneConfig.inside_space_axes: expected 2 (x, y) or 3 "
+                                 f"(x, y, z), got {self.inside_space_axes}")
         if self.max_tries < 1 or self.min_views < 0:
             raise SyntheticError(f"SceneConfig: max_tries >= 1 and min_views >= 0 expected, "
                                  f"got {self.max_tries}, {self.min_views}")
@@ -152,9 +174,45 @@ def generic_scene_config(cameras: Camera | None = None, space: VoxelGrid | None 
         bounds.append((lo, hi))
     fields = dict(name="generic", num_people=tuple(num_people), box_x_mm=bounds[0],
                   box_y_mm=bounds[1], min_views=2, require_inside_space=True,
-                  amplitude_variant="shelf", person_dropout=hm.SHELF_PERSON_DROPOUT)
+                  inside_space_axes=2, amplitude_variant="shelf", person_dropout=hm.SHELF_PERSON_DROPOUT)
     fields.update(overrides)
     return SceneConfig(**fields)
+
+
+def check_joint_layout(joint_layout: str, where: str) -> None:
+    """Raises ``SyntheticError`` unless ``joint_layout`` is one of ``JOINT_LAYOUTS``."""
+    if joint_layout not in JOINT_LAYOUTS:
+        raise SyntheticError(f"{where}: joint_layout must be one of {JOINT_LAYOUTS}, got "
+                             f"{joint_layout!r}")
+
+
+def convert_layout(joints_mm, joints_vis, joint_layout: str):
+    """COCO-17 people [n, 17, 3], [n, 17] -> the layout's [n, J, 3], [n, J].
+
+    "coco17" returns the inputs unchanged; "panoptic15" applies
+    ``skeletons.panoptic15_from_coco17``.
+    """
+    check_joint_layout(joint_layout, "convert_layout")
+    if joint_layout == "coco17":
+        return joints_mm, joints_vis
+    return skeletons.panoptic15_from_coco17(joints_mm, joints_vis)
+
+
+def layout_roots(joints_mm, joint_layout: str) -> np.ndarray:
+    """[n, 3] roots of people [n, J, 3] in ``joint_layout``: the COCO mid-hip, or the
+    Panoptic body centre (joint ``skeletons.PANOPTIC15_ROOT``)."""
+    check_joint_layout(joint_layout, "layout_roots")
+    joints = np.asarray(joints_mm)
+    if joint_layout == "panoptic15":
+        return joints[:, skeletons.PANOPTIC15_ROOT]
+    return joints[:, list(ROOT_JOINTS)].mean(axis=1)
+
+
+def _sample_amplitudes(rng, num_people, variant, num_joints, joint_layout):
+    if joint_layout == "panoptic15":
+        coco = hm.sample_amplitudes(rng, num_people, variant, skeletons.NUM_COCO_JOINTS)
+        return coco[:, list(_PANOPTIC15_AMPLITUDE_FROM_COCO17)]  # [n, 15]
+    return hm.sample_amplitudes(rng, num_people, variant, num_joints)
 
 
 def _ground_bbox(xy, vis):
@@ -247,7 +305,8 @@ def sample_scene(rng: np.random.Generator, bank: PoseBank, cameras: Camera,
                 ok = views_seeing(cameras, point, config.view_margin_px) >= config.min_views
             if ok and config.require_inside_space:
                 pts = np.concatenate([new_xy, joints[i, :, 2:]], -1)[vis[i]]
-                ok = bool(np.all((pts >= space_lo) & (pts <= space_hi)))
+                k = config.inside_space_axes
+                ok = bool(np.all((pts[:, :k] >= space_lo[:k]) & (pts[:, :k] <= space_hi[:k])))
             if ok:
                 break
         else:
@@ -279,12 +338,15 @@ def visibility_2d(cameras: Camera, uv, in_front, input_wh) -> np.ndarray:
     return in_front & inside & inside_input
 
 
-def _false_positive_candidate(rng, bank, cameras, view, config):
-    """[J, 2] px and [J] bool: a random bank pose at a random place, seen by one view."""
-    pose = bank.poses_mm[rng.integers(len(bank))].astype(np.float64)  # [J, 3]
+def _false_positive_candidate(rng, bank, cameras, view, config, joint_layout="coco17"):
+    """[J, 2] px and [J] bool: a random bank pose at a random place, seen by one view,
+    in ``joint_layout`` (placed as COCO-17, then converted)."""
+    pose = bank.poses_mm[rng.integers(len(bank))].astype(np.float64)  # [17, 3]
     centre = pose[list(ROOT_JOINTS), :2].mean(axis=0)
     pose[:, :2] = _rotate_xy(pose[:, :2] - centre, rng.uniform(-np.pi, np.pi)) + \
         np.array([rng.uniform(*config.box_x_mm), rng.uniform(*config.box_y_mm)])
+    # As for COCO-17, the candidate's own 3D visibility is not used (only the view's).
+    pose, _ = convert_layout(pose, np.ones(pose.shape[0], bool), joint_layout)  # [J, 3]
     one = dataclasses.replace(cameras, **{f.name: np.asarray(getattr(cameras, f.name))[view]
                                           for f in dataclasses.fields(cameras)})
     uv, in_front = rigs.project_points_np(one, pose)  # [1, J, 2], [1, J]
@@ -293,8 +355,8 @@ def _false_positive_candidate(rng, bank, cameras, view, config):
 
 def render_views(rng: np.random.Generator, joints_mm, joints_vis, cameras: Camera,
                  config: SceneConfig, input_wh, heatmap_wh, noise: DetectorNoise | None = None,
-                 bank: PoseBank | None = None) -> np.ndarray:
-    """Step 4: the [V, J, H, W] float32 input heatmaps of one scene.
+                 bank: PoseBank | None = None, *, joint_layout: str = "coco17") -> np.ndarray:
+    """Step 5: the [V, J, H, W] float32 input heatmaps of one scene.
 
     Args:
       rng: the sample's generator.
@@ -303,10 +365,18 @@ def render_views(rng: np.random.Generator, joints_mm, joints_vis, cameras: Camer
       config: amplitude variant and person dropout.
       input_wh: (W_in, H_in) network input px; heatmap_wh: (W_hm, H_hm) px.
       noise: optional detector noise (false positives need ``bank``).
-      bank: pose source of false-positive skeletons.
+      bank: pose source of false-positive skeletons (COCO-17, converted to the layout).
+      joint_layout: the layout of ``joints_mm``, for the amplitude groups, the noise's
+        limb ids and the false positives ("panoptic15" needs J = 15; "coco17" leaves J
+        free when no noise is applied, e.g. for GT of another layout without
+        augmentation).
     """
+    check_joint_layout(joint_layout, "render_views")
     joints = np.asarray(joints_mm, np.float64)
     num_people, num_joints = joints.shape[:2]
+    if joint_layout == "panoptic15" and num_joints != skeletons.NUM_PANOPTIC15_JOINTS:
+        raise SyntheticError(f"render_views: joint_layout 'panoptic15' expects joints_mm "
+                             f"[n, 15, 3], got {joints.shape}")
     uv, in_front = rigs.project_points_np(cameras, joints)  # [V, n, J, 2], [V, n, J]
     vis2d = visibility_2d(cameras, uv, in_front, input_wh) & np.asarray(joints_vis, bool)[None]
     wh = np.asarray(cameras.image_wh, np.float64).reshape(-1, 2)
@@ -316,8 +386,8 @@ def render_views(rng: np.random.Generator, joints_mm, joints_vis, cameras: Camer
         if config.amplitude_variant is None:
             amplitude = np.ones((num_people, num_joints))
         else:
-            amplitude = hm.sample_amplitudes(rng, num_people, config.amplitude_variant,
-                                             num_joints)
+            amplitude = _sample_amplitudes(rng, num_people, config.amplitude_variant,
+                                           num_joints, joint_layout)
         vis = vis2d[v]
         if config.person_dropout > 0:
             vis = vis & hm.sample_person_keep(rng, num_people, config.person_dropout)[:, None]
@@ -325,15 +395,19 @@ def render_views(rng: np.random.Generator, joints_mm, joints_vis, cameras: Camer
         if noise is not None:
             fp_uv = fp_vis = None
             if noise.false_positive_prob > 0 and bank is not None:
-                fp_uv, fp_vis = _false_positive_candidate(rng, bank, cameras, v, config)
-            uv_v, vis, amplitude = noise.apply(rng, uv_v, vis, amplitude, fp_uv, fp_vis)
+                fp_uv, fp_vis = _false_positive_candidate(rng, bank, cameras, v, config,
+                                                          joint_layout)
+            uv_v, vis, amplitude = noise.apply(rng, uv_v, vis, amplitude, fp_uv, fp_vis,
+                                               joint_layout=joint_layout)
         uv_hm = hm.image_to_heatmap_np(uv_v, wh[v], input_wh, heatmap_wh)
         hm.render_heatmaps(uv_hm, vis, amplitude, heatmap_wh, out=out[v])
     return out
 
 
-def pad_people(joints_mm, joints_vis, max_people: int) -> dict[str, np.ndarray]:
-    """Pads n people to ``max_people`` slots: joints_mm, joints_vis, roots_mm, person_valid."""
+def pad_people(joints_mm, joints_vis, max_people: int,
+               joint_layout: str = "coco17") -> dict[str, np.ndarray]:
+    """Pads n people to ``max_people`` slots: joints_mm, joints_vis, roots_mm (the
+    layout's root, ``layout_roots``), person_valid."""
     joints = np.asarray(joints_mm, np.float64)
     n, num_joints = joints.shape[:2]
     if n > max_people:
@@ -343,14 +417,15 @@ def pad_people(joints_mm, joints_vis, max_people: int) -> dict[str, np.ndarray]:
     out_vis = np.zeros((max_people, num_joints), bool)
     out_vis[:n] = joints_vis
     roots = np.zeros((max_people, 3), np.float32)
-    roots[:n] = joints[:, list(ROOT_JOINTS)].mean(axis=1)
+    roots[:n] = layout_roots(joints, joint_layout)
     valid = np.arange(max_people) < n
     return dict(roots_mm=roots, joints_mm=out_joints, joints_vis=out_vis, person_valid=valid)
 
 
 def synthetic_sample(seed: int, index: int, *, bank: PoseBank, cameras: Camera,
                      config: SceneConfig, capture_grid: VoxelGrid, input_wh, heatmap_wh,
-                     max_people: int, noise: DetectorNoise | None = None) -> dict[str, np.ndarray]:
+                     max_people: int, noise: DetectorNoise | None = None,
+                     joint_layout: str = "coco17") -> dict[str, np.ndarray]:
     """One training sample (schema in the module docstring), a pure function of (seed, index).
 
     Args:
@@ -363,17 +438,21 @@ def synthetic_sample(seed: int, index: int, *, bank: PoseBank, cameras: Camera,
       heatmap_wh: (W_hm, H_hm) heatmap px.
       max_people: P_max >= config.num_people[1].
       noise: optional ``DetectorNoise``.
+      joint_layout: "coco17" (the bank's joints) or "panoptic15" (converted after
+        placement, before projection; root = body centre).
 
     References: PROTOCOLS.md 4 (scene), 1.5 (target).
     """
+    check_joint_layout(joint_layout, "synthetic_sample")
     if max_people < config.num_people[1]:
         raise SyntheticError(f"synthetic_sample: max_people={max_people} is below the preset's "
                              f"{config.num_people[1]} people")
     rng = np.random.default_rng((int(seed), int(index)))
-    joints, vis = sample_scene(rng, bank, cameras, config, capture_grid)
-    sample = pad_people(joints, vis, max_people)
+    joints, vis = sample_scene(rng, bank, cameras, config, capture_grid)  # COCO-17
+    joints, vis = convert_layout(joints, vis, joint_layout)
+    sample = pad_people(joints, vis, max_people, joint_layout)
     sample["heatmaps"] = render_views(rng, joints, vis, cameras, config, input_wh, heatmap_wh,
-                                      noise, bank)
+                                      noise, bank, joint_layout=joint_layout)
     sample["cpn_target"] = hm.root_target(sample["roots_mm"], sample["person_valid"],
                                           capture_grid)
     return sample

@@ -94,3 +94,38 @@ def coco17_to_joints14(
         head_bottom = alpha_head * bottom0 + (1.0 - alpha_head) * head_bottom
     head = np.stack([head_bottom, head_top], axis=-2)  # [..., 2, 3]
     return np.concatenate([body, head], axis=-2)  # [..., 14, 3]
+
+
+def joints14_to_coco17(joints14: np.ndarray) -> np.ndarray:
+    """COCO-17 joints from 14-joint GT, to render input heatmaps from projected GT.
+
+    The 12 body joints map one to one. The 14-joint GT has no face keypoints, so the
+    five are placed with the face model the training poses use
+    (``vtp_jax.data.mocap.layouts.face_keypoints``): up = bottom-head -> top-head, the
+    skull pivot ``HEAD_TOP_ABOVE_HEAD_MM`` below the top-head joint, forward from the
+    shoulders and hips. Rendering face keypoints the way the training data places them
+    keeps the evaluation input in the training distribution (an earlier version put all
+    five on the middle of the head segment, which no detector produces).
+
+    Args:
+      joints14: [..., 14, 3] joints, world mm, z up, in ``JOINTS14_NAMES`` order.
+
+    Returns:
+      [..., 17, 3] float32 COCO-17 joints, mm.
+    """
+    from vtp_jax.data.mocap.layouts import HEAD_TOP_ABOVE_HEAD_MM, face_keypoints
+
+    joints14 = np.asarray(joints14, np.float64)
+    if joints14.ndim < 2 or joints14.shape[-2:] != (NUM_JOINTS14, 3):
+        raise MetricsInputError(
+            f"joints14.joints14_to_coco17: joints14 expected [..., 14, 3], got {joints14.shape}")
+    lead = joints14.shape[:-2]
+    flat = joints14.reshape(-1, NUM_JOINTS14, 3)  # [F, 14, 3]
+    out = np.zeros((flat.shape[0], NUM_COCO_JOINTS, 3), np.float64)
+    out[:, list(COCO17_TO_JOINTS14)] = flat[:, :12]
+    bottom, top = flat[:, 12], flat[:, 13]
+    up = top - bottom
+    up /= np.maximum(np.linalg.norm(up, axis=-1, keepdims=True), 1e-9)
+    pivot = top - HEAD_TOP_ABOVE_HEAD_MM * up
+    out[:, :5] = face_keypoints(pivot, bottom, out[:, 5], out[:, 6], out[:, 11], out[:, 12])
+    return out.reshape(lead + (NUM_COCO_JOINTS, 3)).astype(np.float32)

@@ -72,6 +72,11 @@ def _step_dirs(directory: pathlib.Path) -> list[int]:
                   reverse=True)
 
 
+def has_checkpoint(workdir: str | os.PathLike) -> bool:
+    """Whether ``workdir/checkpoints`` holds any step directory (usable or not)."""
+    return bool(_step_dirs(checkpoint_dir(workdir)))
+
+
 def _quarantine(directory: pathlib.Path, step: int) -> None:
     if jax.process_index() != 0:
         return

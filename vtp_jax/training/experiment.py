@@ -32,7 +32,7 @@ from vtp_jax.data.pose_bank import PoseBank
 from vtp_jax.geometry.cameras import Camera, project_points, stack_cameras
 from vtp_jax.geometry.voxels import VoxelGrid
 from vtp_jax.models.registry import get_model
-from vtp_jax.training import loop, optim
+from vtp_jax.training import loop, optim, warm_start
 
 
 class ConfigError(ValueError):
@@ -120,10 +120,42 @@ def build_noise(config, *, force: bool = False) -> DetectorNoise | None:
 
 def build_optimizer(config):
     t = config.train
-    return optim.make_optimizer(t.learning_rate, t.schedule, total_steps=int(t.steps),
-                                warmup_steps=int(t.warmup_steps),
-                                clip_norm=float(t.clip_norm) or None,
-                                cpn_schedule=t.cpn_schedule, cpn_every_n=int(t.cpn_every_n))
+    tx = optim.make_optimizer(t.learning_rate, t.schedule, total_steps=int(t.steps),
+                              warmup_steps=int(t.warmup_steps),
+                              clip_norm=float(t.clip_norm) or None,
+                              cpn_schedule=t.cpn_schedule, cpn_every_n=int(t.cpn_every_n))
+    return warm_start.freeze_optimizer(tx, tuple(t.get("freeze", ())))
+
+
+def load_run_config(run_dir) -> ml_collections.ConfigDict:
+    """The ``config.json`` a ``train.py`` run saved beside its checkpoints."""
+    import json
+
+    path = pathlib.Path(run_dir) / "config.json"
+    if not path.is_file():
+        raise ConfigError(f"{path} not found: expected a train.py run directory (checkpoints/ "
+                          "and config.json) or a pretrained/ model directory")
+    try:
+        return ml_collections.ConfigDict(json.loads(path.read_text()))
+    except json.JSONDecodeError as error:
+        raise ConfigError(f"{path}: not valid JSON ({error})") from error
+
+
+def warm_start_init(config, init_fn, workdir):
+    """``init_fn``, or one taking ``config.train.init_modules`` from the run in
+    ``config.train.init_from`` when ``workdir`` has no checkpoint of its own yet (a
+    resumed run restores its own state and never rereads the source)."""
+    from vtp_jax.training import checkpointing
+
+    source = config.train.get("init_from", "")
+    if not source or checkpointing.has_checkpoint(workdir):
+        return init_fn
+    variables, step = restore_variables(load_run_config(source), source)
+    logging.warning("initialising %s from %s (step %d)",
+                    ", ".join(config.train.get("init_modules", ())) or "all modules", source,
+                    step)
+    return warm_start.warm_start_init_fn(init_fn, variables, source=str(source),
+                                         modules=tuple(config.train.get("init_modules", ())))
 
 
 def build_scene(config, cameras, capture):
@@ -147,12 +179,14 @@ def build_scene(config, cameras, capture):
 
 
 def build_dataset(config, cameras, bank, *, seed: int) -> pipeline.SyntheticDataset:
+    """Synthetic scenes from the (COCO-17) ``bank`` in ``config.data.joint_layout``."""
     capture, _ = build_grids(config)
     return pipeline.SyntheticDataset(
         bank=bank, cameras=cameras, scene_config=build_scene(config, cameras, capture),
         capture_grid=capture, input_wh=tuple(config.data.input_wh),
         heatmap_wh=tuple(config.data.heatmap_wh), max_people=int(config.data.max_people),
-        noise=build_noise(config), seed=int(seed))
+        noise=build_noise(config), seed=int(seed),
+        joint_layout=str(config.data.get("joint_layout", "coco17")))
 
 
 # ----------------------------------------------------------------------------- validation
@@ -160,7 +194,17 @@ def build_dataset(config, cameras, bank, *, seed: int) -> pipeline.SyntheticData
 
 def validate_config(config, cameras: Camera | None = None) -> None:
     """Fails fast, with the field name, on configs that cannot run."""
+    from vtp_jax.skeletons import JOINT_LAYOUTS
+
     s, c, m = config.space, config.cube, config.model
+    layout = config.data.get("joint_layout", "coco17")  # configs saved before the field
+    if layout not in JOINT_LAYOUTS:
+        raise ConfigError(f"config.data.joint_layout={layout!r}: expected one of "
+                          f"{sorted(JOINT_LAYOUTS)}")
+    if int(config.data.num_joints) != JOINT_LAYOUTS[layout]:
+        raise ConfigError(f"config.data.num_joints={int(config.data.num_joints)} does not match "
+                          f"config.data.joint_layout={layout!r}, which has "
+                          f"{JOINT_LAYOUTS[layout]} joints")
     for name, shape in (("space.cpn_shape", s.cpn_shape), ("cube.shape", c.shape)):
         if len(shape) != 3 or any(int(n) < 2 for n in shape):
             raise ConfigError(f"config.{name}: expected 3 voxel counts >= 2, got {tuple(shape)}")
@@ -326,11 +370,13 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict:
     tx = build_optimizer(config)
     loss_fn = make_loss_fn(model, cameras, cpn_schedule=t.cpn_schedule,
                            cpn_every_n=int(t.cpn_every_n), head_proposals=t.head_proposals)
+    loss_fn = warm_start.freeze_loss_fn(loss_fn, tuple(t.get("freeze", ())))
+    init_fn = warm_start_init(config, make_init_fn(model, cameras, example), workdir)
     batch_fn = _batch_fn(dataset, batch_size, int(config.data.num_workers))
     val = evaluation.SyntheticValidation(config, cameras, bank)
     eval_fn = functools.partial(val.evaluate_state, build_model(config, batch_axis=False))
     state = loop.train(
-        workdir=workdir, init_fn=make_init_fn(model, cameras, example), loss_fn=loss_fn,
+        workdir=workdir, init_fn=init_fn, loss_fn=loss_fn,
         batch_fn=batch_fn, tx=tx, num_steps=int(t.steps), batch_size=batch_size,
         seed=int(config.seed), checkpoint_every=int(t.checkpoint_every), keep=int(t.keep),
         max_consecutive_skips=int(t.max_consecutive_skips), eval_fn=eval_fn,
