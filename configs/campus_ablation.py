@@ -9,14 +9,20 @@ same synthetic Campus scenes (``campus.py:cpu``, detector-like noise on), on top
 shared Cuboid Proposal Network taken from ``cpn_from`` (the shipped Campus model, itself
 trained on synthetic scenes only) and frozen, so variants differ in the head alone.
 ``seed`` changes the head's initialisation and the synthetic scene stream together.
-Variants change one thing of the ``cpu-small`` head (conv + transformer branches,
-embedding 64, 2 heads, depth 2, bucket 64, Sinkhorn attention); ``prn`` swaps the whole
-head for the VoxelPose V2V pose regression network at the same 16^3 cube.
+Scale: a 12^3 cube over 2000 mm (182 mm voxels; the shipped models use 16^3) and 600
+steps, so that 12 runs fit in about an hour and a half on 2 cores (the frozen CPN is
+not even run in training: proposals are GT roots snapped to its grid). 400-step runs at
+16^3 had not learnt enough to rank anything (PCP < 20). The base head is ``cpu-small`` at
+12^3 (conv + transformer branches, embedding 64, 2 heads, depth 2, bucket 48 = 36
+buckets over 1728 tokens, Sinkhorn attention); each variant changes one thing of it;
+``prn`` swaps the whole head for the VoxelPose V2V pose regression network at the same
+cube.
 """
 
 from configs import campus, common
 
 # Overrides of the VTP head (vtp_jax.models.vtp_head.VTPHead fields) per variant.
+BASE = {"bucket_size": 48}
 VARIANTS = {
     "both": {},
     "cnn_only": {"branches": "conv"},
@@ -24,8 +30,8 @@ VARIANTS = {
     "emb32": {"embed_dim": 32},
     "emb128": {"embed_dim": 128},
     "heads4": {"heads": 4},
-    "bucket32": {"bucket_size": 32},
-    "bucket128": {"bucket_size": 128},
+    "bucket24": {"bucket_size": 24},
+    "bucket96": {"bucket_size": 96},
     "local": {"attention": "local"},
     "dense": {"attention": "dense"},
     "prn": None,  # the VoxelPose PRN baseline
@@ -33,7 +39,7 @@ VARIANTS = {
 
 
 def get_config(arg=None):
-    a = common.parse_arg(arg, variant="both", seed=0, steps=400,
+    a = common.parse_arg(arg, variant="both", seed=0, steps=600,
                          cpn_from="pretrained/campus", pose_bank="runs/banks/mocap.npz")
     if a.variant not in VARIANTS:
         raise ValueError(f"configs/campus_ablation.py: variant={a.variant!r} unknown; expected "
@@ -43,11 +49,12 @@ def get_config(arg=None):
                           + (f",pose_bank={a.pose_bank}" if a.pose_bank else ""))
     c.seed = a.seed
     # Campus shows 3 people: 1-3 per training scene and 3 head slots (every slot costs
-    # a head evaluation) keep a 400-step run near 8 minutes on one core.
+    # a head evaluation).
     c.data.num_people = (1, 3)
     c.data.max_people = 3
+    c.cube.shape = (12, 12, 12)  # voxels over the 2000 mm cube
     if not prn:
-        c.model.head_options = common.ml_collections.ConfigDict(VARIANTS[a.variant])
+        c.model.head_options = common.ml_collections.ConfigDict({**BASE, **VARIANTS[a.variant]})
     c.train.init_from = a.cpn_from
     c.train.init_modules = ("cpn",)
     c.train.freeze = ("cpn",)

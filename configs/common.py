@@ -15,15 +15,15 @@ def parse_arg(arg, **defaults):
     """Parses ``"cpu,heads=4"`` into a ConfigDict over ``defaults``.
 
     Bare words set a boolean default to True; ``k=v`` casts v to the type of
-    the default. Unknown keys are an error, so typos fail loudly.
+    the default (``k=`` gives an empty string). Unknown keys are an error, so typos fail loudly.
     """
     out = ml_collections.ConfigDict(defaults)
     for item in filter(None, (arg or "").split(",")):
-        name, _, value = item.partition("=")
+        name, sep, value = item.partition("=")
         if name not in defaults:
             raise ValueError(f"config arg {name!r} unknown; expected one of {sorted(defaults)}")
         default = defaults[name]
-        if not value:
+        if not sep:
             out[name] = True
         elif isinstance(default, bool):
             out[name] = value.lower() in ("1", "true", "yes")

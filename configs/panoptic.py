@@ -44,5 +44,8 @@ def get_config(arg=None):
         c.data.noise.enabled = a.noise
         # GT roots: no CPN to train, so fewer steps reach a useful head (~35 min).
         c.train.steps = 2000
+        # The model's own proposals, i.e. the exact GT roots it is evaluated with (not
+        # snapped to a CPN grid, which this model does not have).
+        c.train.head_proposals = "cpn"
         c.train.eval_every = 500
     return c

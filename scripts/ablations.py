@@ -1,6 +1,6 @@
 """Trains and evaluates the head ablations of ``configs/campus_ablation.py``.
 
-  .venv/bin/python scripts/ablations.py [--variants both,prn] [--seeds 0,1] [--steps 400] \
+  .venv/bin/python scripts/ablations.py [--variants both,prn] [--seeds 0,1] [--steps 600] \
       [--cpus 0,1] [--data-dir ../shared/data]
 
 Each (variant, seed) trains in ``runs/ablations/<variant>_s<seed>`` with ``train.py``
@@ -27,21 +27,21 @@ sys.path.insert(0, str(REPO))
 from configs import campus_ablation  # noqa: E402
 
 MAIN = ("both", "prn")
-# Every variant but bucket 128 (4096 tokens in 32 buckets): 13 runs of 400 steps are
-# what 2 cores do in about an hour.
+# Every variant but bucket 96: 12 runs of 600 steps.
 DEFAULT_VARIANTS = ("both", "prn", "cnn_only", "transformer_only", "emb32", "emb128",
-                    "heads4", "bucket32", "local", "dense")
+                    "heads4", "bucket24", "local", "dense")
 DESCRIPTIONS = {
-    "both": "conv + transformer branches (cpu-small: E 64, 2 heads, bucket 64, Sinkhorn)",
+    "both": "conv + transformer branches (cpu-small at 12^3: E 64, 2 heads, bucket 48, "
+            "Sinkhorn)",
     "cnn_only": "conv branch only",
     "transformer_only": "transformer branch only",
     "emb32": "embedding 32",
     "emb128": "embedding 128",
     "heads4": "4 attention heads",
-    "bucket32": "bucket 32",
-    "bucket128": "bucket 128",
+    "bucket24": "bucket 24 (72 buckets)",
+    "bucket96": "bucket 96 (18 buckets)",
     "local": "local (unsorted) bucket attention",
-    "dense": "dense attention over all 4096 tokens",
+    "dense": "dense attention over all 1728 tokens",
     "prn": "VoxelPose PRN (V2V) head instead of VTP",
 }
 
@@ -88,7 +88,7 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--variants", default=",".join(DEFAULT_VARIANTS))
     parser.add_argument("--seeds", default="0,1")
-    parser.add_argument("--steps", type=int, default=400)
+    parser.add_argument("--steps", type=int, default=600)
     parser.add_argument("--cpus", default="", help="one training per listed core, e.g. 0,1")
     parser.add_argument("--workroot", default=str(REPO / "runs" / "ablations"))
     parser.add_argument("--out", default=str(REPO / "results" / "ablations.json"))

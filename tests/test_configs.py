@@ -2,7 +2,7 @@
 
 import pytest
 
-from configs import campus, demo, panoptic, shelf, smoke
+from configs import campus, campus_ablation, common, demo, panoptic, shelf, smoke
 from vtp_jax.training import experiment
 from vtp_jax.training.experiment import ConfigError, validate_config
 
@@ -10,7 +10,9 @@ from vtp_jax.training.experiment import ConfigError, validate_config
 VARIANTS = [(shelf, ""), (shelf, "paper"), (shelf, "cpu"), (shelf, "voxelpose"),
             (shelf, "cpu,voxelpose"), (campus, ""), (campus, "paper"), (campus, "cpu"),
             (panoptic, ""), (panoptic, "proposals"), (demo, ""), (smoke, ""),
-            (smoke, "dataset=shelf"), (smoke, "dataset=campus"), (smoke, "dataset=panoptic")]
+            (smoke, "dataset=shelf"), (smoke, "dataset=campus"), (smoke, "dataset=panoptic"),
+            (panoptic, "cpu"), (shelf, "cpu,init_from=pretrained/campus")]
+VARIANTS += [(campus_ablation, f"variant={v}") for v in campus_ablation.VARIANTS]
 
 
 @pytest.mark.parametrize("module,arg", VARIANTS)
@@ -19,6 +21,25 @@ def test_variants_validate_against_their_rig(module, arg, data_dir):
     cameras, names = experiment.build_cameras(config)
     assert len(names) == cameras.R.shape[0] >= 2
     validate_config(config, cameras)
+
+
+def test_parse_arg_types_and_empty_strings():
+    a = common.parse_arg("cpu,steps=7,path=,name=x", cpu=False, steps=1, path="p", name="")
+    assert a.cpu is True and a.steps == 7 and a.path == "" and a.name == "x"
+    with pytest.raises(ValueError, match="unknown.*steps"):
+        common.parse_arg("step=3", steps=1)
+
+
+def test_fine_tune_and_ablation_variants_set_warm_starts():
+    c = shelf.get_config("cpu,init_from=pretrained/campus")
+    assert c.train.init_from == "pretrained/campus" and not c.train.freeze
+    assert c.train.steps < shelf.get_config("cpu").train.steps
+    a = campus_ablation.get_config("variant=prn,seed=1")
+    assert a.model.name == "voxelpose" and a.seed == 1 and tuple(a.train.freeze) == ("cpn",)
+    assert tuple(a.train.init_modules) == ("cpn",) and a.train.init_from
+    assert campus_ablation.get_config("variant=local").model.head_options.attention == "local"
+    with pytest.raises(ValueError, match="variant"):
+        campus_ablation.get_config("variant=nope")
 
 
 def test_unknown_variant_is_an_error():

@@ -267,17 +267,23 @@ def snap_to_grid(points_mm: jax.Array, grid: VoxelGrid) -> jax.Array:
 
 
 def make_loss_fn(model, cameras: Camera, *, cpn_schedule="summed", cpn_every_n=4,
-                 head_proposals="cpn"):
+                 head_proposals="cpn", frozen=()):
     """``loss_fn(params, batch_stats, batch, key, step)`` for ``loop.train``.
 
     ``head_proposals``: "cpn" trains the head on the CPN's proposals matched to GT
     within 500 mm (the reference); "gt_snapped" trains it on every GT root snapped to
     the CPN grid (a departure that makes short CPU runs useful: the head learns from
     step one, on cubes centred as a converged CPN would centre them).
+
+    ``frozen``: modules that do not train (``warm_start.freeze_loss_fn`` wraps the
+    result). A frozen CPN with "gt_snapped" proposals has nothing to contribute to the
+    loss, so it is not run at all (its parameters and statistics pass through).
     """
     if head_proposals not in HEAD_PROPOSALS:
         raise ConfigError(f"config.train.head_proposals={head_proposals!r}: expected one of "
                           f"{HEAD_PROPOSALS}")
+    if "cpn" in frozen and head_proposals == "gt_snapped" and not model.use_gt_roots:
+        model = model.clone(use_gt_roots=True)  # proposals = GT roots; no CPN call
 
     def per_frame(params, batch_stats, frame, key):
         dropout_key, gumbel_key = jax.random.split(key)
@@ -368,9 +374,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict:
     example = pipeline.stack_samples([dataset.sample(0)])
     t = config.train
     tx = build_optimizer(config)
+    frozen = tuple(t.get("freeze", ()))
     loss_fn = make_loss_fn(model, cameras, cpn_schedule=t.cpn_schedule,
-                           cpn_every_n=int(t.cpn_every_n), head_proposals=t.head_proposals)
-    loss_fn = warm_start.freeze_loss_fn(loss_fn, tuple(t.get("freeze", ())))
+                           cpn_every_n=int(t.cpn_every_n), head_proposals=t.head_proposals,
+                           frozen=frozen)
+    loss_fn = warm_start.freeze_loss_fn(loss_fn, frozen)
     init_fn = warm_start_init(config, make_init_fn(model, cameras, example), workdir)
     batch_fn = _batch_fn(dataset, batch_size, int(config.data.num_workers))
     val = evaluation.SyntheticValidation(config, cameras, bank)

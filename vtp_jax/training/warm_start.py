@@ -86,8 +86,9 @@ def freeze_loss_fn(loss_fn: Callable, frozen: Sequence[str]) -> Callable:
         params = {name: jax.lax.stop_gradient(p) if name in frozen else p
                   for name, p in params.items()}
         loss, (new_stats, metrics) = loss_fn(params, batch_stats, batch, key, step)
-        new_stats = {name: batch_stats[name] if name in frozen else s
-                     for name, s in new_stats.items()}
+        # A frozen module may not have run at all (no entry in new_stats).
+        new_stats = {name: batch_stats[name] if name in frozen else new_stats.get(name, s)
+                     for name, s in batch_stats.items()}
         return loss, (new_stats, metrics)
 
     return wrapped
