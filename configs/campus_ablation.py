@@ -35,6 +35,8 @@ VARIANTS = {
     "local": {"attention": "local"},
     "dense": {"attention": "dense"},
     "prn": None,  # the VoxelPose PRN baseline
+    # Diagnosis of the VTP/PRN gap: the released head starts its soft-argmax as an argmax.
+    "smooth_init": {"output_scale_init": 0.01},
 }
 
 

@@ -26,9 +26,9 @@ sys.path.insert(0, str(REPO))
 
 from configs import campus_ablation  # noqa: E402
 
-MAIN = ("both", "prn")
+MAIN = ("both", "prn", "smooth_init")
 # Every variant but bucket 96: 12 runs of 600 steps.
-DEFAULT_VARIANTS = ("both", "prn", "cnn_only", "transformer_only", "emb32", "emb128",
+DEFAULT_VARIANTS = ("both", "prn", "smooth_init", "cnn_only", "transformer_only", "emb32", "emb128",
                     "heads4", "bucket24", "local", "dense")
 DESCRIPTIONS = {
     "both": "conv + transformer branches (cpu-small at 12^3: E 64, 2 heads, bucket 48, "
@@ -43,6 +43,7 @@ DESCRIPTIONS = {
     "local": "local (unsorted) bucket attention",
     "dense": "dense attention over all 1728 tokens",
     "prn": "VoxelPose PRN (V2V) head instead of VTP",
+    "smooth_init": "both, last decoder BN scale initialised at 0.01 (smooth soft-argmax start)",
 }
 
 

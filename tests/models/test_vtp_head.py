@@ -197,3 +197,22 @@ def test_learning_check_overfits_blobs():
         losses.append(float(loss))
     first, last = np.mean(losses[:5]), np.mean(losses[-10:])
     assert last <= first / 10.0, (first, last)
+
+
+def test_output_scale_init_starts_the_soft_argmax_near_the_cube_centre():
+    """The released init (BN scale 1 on the last block) makes the beta = 100 soft-argmax
+    an argmax at some voxel; output_scale_init=0.01 starts it near the centre."""
+    grid = VoxelGrid((0.0, 0.0, 0.0), (2000.0, 2000.0, 2000.0), (8, 8, 8))
+    cubes, _ = _blob_batch(grid, 4, jax.random.key(3))
+    valid = jnp.ones(4, bool)
+    dist = {}
+    for scale in (1.0, 0.01):
+        head = vtp_head_preset("cpu-tiny", J, output_scale_init=scale)
+        variables = head.init(jax.random.key(4), cubes, valid, train=False)
+        vol, _ = head.apply(variables, cubes, valid, train=True, mutable=["batch_stats"],
+                            rngs={"dropout": jax.random.key(5), "gumbel": jax.random.key(6)})
+        joints = jax.vmap(lambda v: soft_argmax(v.transpose(3, 0, 1, 2), grid))(vol)
+        dist[scale] = float(jnp.mean(jnp.linalg.norm(joints, axis=-1)))  # from the centre
+        bn = variables["params"]["Conv3DBlock_3"]["MaskedBatchNorm_0"]["scale"]
+        np.testing.assert_allclose(bn, scale, rtol=1e-6)
+    assert dist[0.01] < 0.5 * dist[1.0], dist  # mm

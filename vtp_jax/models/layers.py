@@ -38,12 +38,14 @@ class MaskedBatchNorm(nn.Module):
         pooled (e.g. the frame-batch axis of an ``nn.vmap``), giving one set of
         statistics for the whole batch.
       unbiased_running_var: update ``var`` with n/(n-1) x the batch variance (PyTorch).
+      scale_init: initial value of the learned scale (1: PyTorch's and Flax's default).
     """
 
     momentum: float = 0.9
     epsilon: float = 1e-5
     axis_name: str | None = None
     unbiased_running_var: bool = False
+    scale_init: float = 1.0
 
     @nn.compact
     def __call__(self, x: jax.Array, mask: jax.Array | None = None, *,
@@ -56,7 +58,8 @@ class MaskedBatchNorm(nn.Module):
         the running statistics are used and left unchanged.
         """
         features = x.shape[-1]
-        scale = self.param("scale", nn.initializers.ones, (features,), jnp.float32)
+        scale = self.param("scale", nn.initializers.constant(self.scale_init), (features,),
+                           jnp.float32)
         bias = self.param("bias", nn.initializers.zeros, (features,), jnp.float32)
         ra_mean = self.variable("batch_stats", "mean", jnp.zeros, (features,), jnp.float32)
         ra_var = self.variable("batch_stats", "var", jnp.ones, (features,), jnp.float32)
@@ -145,11 +148,13 @@ class Conv3DBlock(nn.Module):
     kernel_size: int = 3
     weight_init: str = "v2v"  # "v2v" or "torch", see conv3d
     bn_axis_name: str | None = None
+    bn_scale_init: float = 1.0
 
     @nn.compact
     def __call__(self, x, mask=None, *, train: bool):
         x = conv3d(self.features, self.kernel_size, x.shape[-1], init=self.weight_init)(x)
-        x = MaskedBatchNorm(axis_name=self.bn_axis_name)(x, mask, train=train)
+        x = MaskedBatchNorm(axis_name=self.bn_axis_name, scale_init=self.bn_scale_init)(
+            x, mask, train=train)
         return nn.relu(x)
 
 

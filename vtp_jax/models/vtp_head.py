@@ -77,6 +77,12 @@ class VTPHead(nn.Module):
         temperature, value_fix); ``bucket_size`` is added for bucketed attentions.
       stochastic_eval: also draw Gumbel noise in eval (released-library behaviour).
       remat: rematerialise the transformer blocks (memory for compute).
+      output_scale_init: initial BN scale of the last decoder block. 1.0 is the released
+        code's (PyTorch default): the output is then batch-normalised to unit spread and
+        the beta = 100 soft-argmax starts as a near-argmax at a random voxel, with tiny,
+        noisy gradients. A small value (e.g. 0.01) starts it smooth, near the cube
+        centre (the V2V PRN gets this from its N(0, 0.001) weights). Only the initial
+        value changes; the parameters are the same.
       bn_axis_name: forwarded to the masked BatchNorms.
     """
 
@@ -95,6 +101,7 @@ class VTPHead(nn.Module):
     attention_options: Mapping[str, Any] | None = None
     stochastic_eval: bool = False
     remat: bool = False
+    output_scale_init: float = 1.0
     bn_axis_name: str | None = None
 
     def _attention_options(self) -> dict[str, Any]:
@@ -163,7 +170,8 @@ class VTPHead(nn.Module):
         x = jnp.concatenate(features, axis=-1)  # [P, X, Y, Z, C2 + E]
         kw = dict(weight_init="torch", bn_axis_name=self.bn_axis_name)
         x = Conv3DBlock(self.num_joints, 3, **kw)(x, valid, train=train)
-        x = Conv3DBlock(self.num_joints, 3, **kw)(x, valid, train=train)
+        x = Conv3DBlock(self.num_joints, 3, bn_scale_init=self.output_scale_init, **kw)(
+            x, valid, train=train)
         return jnp.where(valid[:, None, None, None, None], x, 0.0)
 
 
