@@ -14,7 +14,8 @@ steps, so that 12 runs fit in about an hour and a half on 2 cores (the frozen CP
 not even run in training: proposals are GT roots snapped to its grid). 400-step runs at
 16^3 had not learnt enough to rank anything (PCP < 20). The base head is ``cpu-small`` at
 12^3 (conv + transformer branches, embedding 64, 2 heads, depth 2, bucket 48 = 36
-buckets over 1728 tokens, Sinkhorn attention); each variant changes one thing of it;
+buckets over 1728 tokens, Sinkhorn attention, last decoder BN scale initialised at 0.01;
+``released_init`` restores the released 1.0); each variant changes one thing of it;
 ``prn`` swaps the whole head for the VoxelPose V2V pose regression network at the same
 cube.
 """
@@ -22,9 +23,13 @@ cube.
 from configs import campus, common
 
 # Overrides of the VTP head (vtp_jax.models.vtp_head.VTPHead fields) per variant.
-BASE = {"bucket_size": 48}
+# The base head starts its soft-argmax smooth (output_scale_init, vtp_head.VTPHead):
+# with the released init (BN scale 1, variant released_init) a 600-step head reaches
+# PCP ~32, with 0.01 ~77, so every comparison below would measure the slow start.
+BASE = {"bucket_size": 48, "output_scale_init": 0.01}
 VARIANTS = {
     "both": {},
+    "released_init": {"output_scale_init": 1.0},
     "cnn_only": {"branches": "conv"},
     "transformer_only": {"branches": "transformer"},
     "emb32": {"embed_dim": 32},
@@ -35,8 +40,6 @@ VARIANTS = {
     "local": {"attention": "local"},
     "dense": {"attention": "dense"},
     "prn": None,  # the VoxelPose PRN baseline
-    # Diagnosis of the VTP/PRN gap: the released head starts its soft-argmax as an argmax.
-    "smooth_init": {"output_scale_init": 0.01},
 }
 
 

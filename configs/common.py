@@ -169,7 +169,8 @@ def synthetic_dataset_config(arg, *, dataset: str, input_wh, heatmap_wh, heads: 
 def apply_cpu_scale(c, *, voxelpose: bool = False) -> None:
     """Shrinks a paper-scale config to train in about an hour on 2 CPU cores: a
     40x40x12-voxel CPN grid (about 200 mm pitch on Shelf), 16^3 person cubes (133 mm
-    pitch), the ``cpu-small`` head, narrower V2V widths with a k3 front conv, 1-5 people
+    pitch), the ``cpu-small`` head with a smooth soft-argmax start
+    (``output_scale_init=0.01``), narrower V2V widths with a k3 front conv, 1-5 people
     per scene and 5 proposal slots (every slot costs a head evaluation), batch 1."""
     c.space.cpn_shape = (40, 40, 12)  # voxels
     c.cube.shape = (16, 16, 16)  # voxels over the 2000 mm cube
@@ -177,7 +178,11 @@ def apply_cpu_scale(c, *, voxelpose: bool = False) -> None:
     c.model.cpn_front_kernel = 3
     if not voxelpose:
         c.model.head_preset = "cpu-small"
-        c.model.head_options = ml_collections.ConfigDict()
+        # Start the beta = 100 soft-argmax smooth instead of as an argmax (the released
+        # init): at 600 steps a head reaches Campus PCP ~77 instead of ~32
+        # (RESULTS.md ablations). The shipped models predate this (their config.json
+        # has the released 1.0).
+        c.model.head_options = ml_collections.ConfigDict({"output_scale_init": 0.01})
     c.data.num_people = (1, 5)
     c.data.max_people = 5
     c.model.max_proposals = 5

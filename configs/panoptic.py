@@ -42,10 +42,10 @@ def get_config(arg=None):
         common.apply_cpu_scale(c)
         c.data.scene = "generic"  # box = the Panoptic capture space less 500 mm
         c.data.noise.enabled = a.noise
-        # GT roots: no CPN to train, so fewer steps reach a useful head (~35 min).
-        c.train.steps = 2000
+        # GT roots: no CPN to train, so fewer steps reach a useful head (~30 min).
+        c.train.steps = 1200
         # The model's own proposals, i.e. the exact GT roots it is evaluated with (not
         # snapped to a CPN grid, which this model does not have).
         c.train.head_proposals = "cpn"
-        c.train.eval_every = 500
+        c.train.eval_every = 400
     return c

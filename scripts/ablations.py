@@ -26,13 +26,14 @@ sys.path.insert(0, str(REPO))
 
 from configs import campus_ablation  # noqa: E402
 
-MAIN = ("both", "prn", "smooth_init")
+MAIN = ("both", "prn", "released_init")
 # Every variant but bucket 96: 12 runs of 600 steps.
-DEFAULT_VARIANTS = ("both", "prn", "smooth_init", "cnn_only", "transformer_only", "emb32", "emb128",
+DEFAULT_VARIANTS = ("both", "prn", "released_init", "cnn_only", "transformer_only", "emb32", "emb128",
                     "heads4", "bucket24", "local", "dense")
 DESCRIPTIONS = {
     "both": "conv + transformer branches (cpu-small at 12^3: E 64, 2 heads, bucket 48, "
-            "Sinkhorn)",
+            "Sinkhorn; last BN scale init 0.01)",
+    "released_init": "both, with the released init of the last decoder BN (scale 1)",
     "cnn_only": "conv branch only",
     "transformer_only": "transformer branch only",
     "emb32": "embedding 32",
@@ -43,7 +44,6 @@ DESCRIPTIONS = {
     "local": "local (unsorted) bucket attention",
     "dense": "dense attention over all 1728 tokens",
     "prn": "VoxelPose PRN (V2V) head instead of VTP",
-    "smooth_init": "both, last decoder BN scale initialised at 0.01 (smooth soft-argmax start)",
 }
 
 
