@@ -164,6 +164,33 @@ def _ablation_table(path: pathlib.Path) -> list[str]:
             variant, rs[0]["description"], f"{rs[0]['head_params']:,}", len(rs),
             cell([r["pcp_average"] for r in rs], ".2f"), cell([r["mpjpe_mm"] for r in rs], ".1f"),
             cell([r["recall_500"] for r in rs], ".1f"), f"{sum(rate) / len(rate):.2f}"])) + " |")
+
+    def mean_pcp(variant):
+        rs = by_variant.get(variant, [])
+        return sum(r["pcp_average"] for r in rs) / len(rs) if rs else float("nan")
+
+    def first_l1(variant):
+        """Mean over seeds of the first logged train L1 (mm), from the run's metrics."""
+        values = []
+        for r in by_variant.get(variant, []):
+            metrics = pathlib.Path(r["checkpoint"]) / "metrics.jsonl"
+            if metrics.exists():
+                logged = [json.loads(x) for x in metrics.read_text().splitlines()]
+                values += [x["pose_l1_mm"] for x in logged if "pose_l1_mm" in x][:1]
+        return sum(values) / len(values) if values else float("nan")
+
+    if {"both", "prn", "released_init"} <= set(by_variant):
+        lines += ["", f"VTP head against the PRN baseline at this budget: PCP {mean_pcp('both'):.1f} "
+                  f"vs {mean_pcp('prn'):.1f}. With the released initialisation of its last "
+                  f"BatchNorm (scale 1) the VTP head reaches only {mean_pcp('released_init'):.1f}: "
+                  "the BN normalises the output volumes to unit spread, so the beta = 100 "
+                  "soft-argmax starts as an argmax at a random voxel (train L1 over the first "
+                  f"logged window {first_l1('released_init'):.0f} mm, against "
+                  f"{first_l1('prn'):.0f} mm for the PRN, whose N(0, 0.001) weights start it "
+                  f"at the cube centre, and {first_l1('both'):.0f} mm with the smooth start) "
+                  "and learns slowly; initialising that scale at 0.01 "
+                  "(`output_scale_init`) removes the gap. The shipped models were trained "
+                  "before this finding, with the released initialisation."]
     return lines + [""]
 
 
@@ -245,12 +272,16 @@ def main() -> None:
     ]
     for name, config in configs.items():
         m, t, d = config["model"], config["train"], config["data"]
-        text.append(f"- **{name}**: head `{m['head_preset']}` ({m['name']}), cube "
+        options = m.get("head_options") or {}
+        text.append(f"- **{name}**: head `{m['head_preset']}` ({m['name']}"
+                    f"{', ' + json.dumps(options) if options else ''}), cube "
                     f"{config['cube']['shape']} voxels over {config['cube']['size_mm']} mm, CPN "
                     f"grid {config['space']['cpn_shape']}, {t['steps']} steps planned at batch "
                     f"{t['batch_size']}, lr {t['learning_rate']} ({t['schedule']}), head "
                     f"proposals `{t['head_proposals']}`, pose source `{d['pose_source']}`, "
-                    f"detector noise {'on' if d['noise']['enabled'] else 'off'}.")
+                    f"detector noise {'on' if d['noise']['enabled'] else 'off'}"
+                    + (f", initialised from `{t['init_from']}`" if t.get("init_from") else "")
+                    + ".")
     args.out.write_text("\n".join(text) + "\n")
     print(args.out.read_text())
 
