@@ -10,6 +10,7 @@ table states the data, the 2D input and the config. Nothing here is typed by han
 
 import argparse
 import json
+import math
 import os
 import pathlib
 import sys
@@ -61,7 +62,10 @@ def _curves(checkpoints: dict, out: pathlib.Path) -> None:
         lines = [json.loads(x) for x in (ckpt / "metrics.jsonl").read_text().splitlines()]
         evals = [x for x in lines if "eval/pcp_pooled" in x]
         train = [x for x in lines if "pose_l1_mm" in x]
-        if evals and all(x["eval/pcp_pooled"] == x["eval/pcp_pooled"] for x in evals):
+        # metrics.jsonl may hold NaN as a string ("nan"): read every value as a float.
+        evals = [{k: float(v) if k.startswith("eval/") else v for k, v in x.items()}
+                 for x in evals]
+        if evals and not any(math.isnan(x["eval/pcp_pooled"]) for x in evals):
             axes[0].plot([x["step"] for x in evals], [x["eval/pcp_pooled"] for x in evals],
                          "o-", label=f"{name}: validation PCP (pooled)")
             axes[1].plot([x["step"] for x in evals],
@@ -189,8 +193,9 @@ def _ablation_table(path: pathlib.Path) -> list[str]:
                   f"{first_l1('prn'):.0f} mm for the PRN, whose N(0, 0.001) weights start it "
                   f"at the cube centre, and {first_l1('both'):.0f} mm with the smooth start) "
                   "and learns slowly; initialising that scale at 0.01 "
-                  "(`output_scale_init`) removes the gap. The shipped models were trained "
-                  "before this finding, with the released initialisation."]
+                  "(`output_scale_init`) removes the gap. The shipped Campus and Shelf models "
+                  "were trained before this finding, with the released initialisation; the "
+                  "Panoptic model and the CPU configs now use 0.01."]
     return lines + [""]
 
 
@@ -275,8 +280,10 @@ def main() -> None:
         options = m.get("head_options") or {}
         text.append(f"- **{name}**: head `{m['head_preset']}` ({m['name']}"
                     f"{', ' + json.dumps(options) if options else ''}), cube "
-                    f"{config['cube']['shape']} voxels over {config['cube']['size_mm']} mm, CPN "
-                    f"grid {config['space']['cpn_shape']}, {t['steps']} steps planned at batch "
+                    f"{config['cube']['shape']} voxels over {config['cube']['size_mm']} mm, "
+                    + ("GT roots (no CPN)" if m.get("use_gt_roots") else
+                       f"CPN grid {config['space']['cpn_shape']}")
+                    + f", {t['steps']} steps planned at batch "
                     f"{t['batch_size']}, lr {t['learning_rate']} ({t['schedule']}), head "
                     f"proposals `{t['head_proposals']}`, pose source `{d['pose_source']}`, "
                     f"detector noise {'on' if d['noise']['enabled'] else 'off'}"

@@ -1,5 +1,5 @@
 """The shipped models load with evaluate.py's machinery and reproduce their recorded
-fixture numbers exactly (evaluation is deterministic)."""
+fixture (Shelf, Campus) or Panoptic-sample numbers exactly (evaluation is deterministic)."""
 
 import json
 import pathlib
@@ -23,10 +23,16 @@ def test_shipped_model_reproduces_fixture_result(model_dir, data_file):
     config = ml_collections.ConfigDict(json.loads((model_dir / "config.json").read_text()))
     variables, step = experiment.restore_variables(config, model_dir)
     assert step == recorded["checkpoint_step"]
-    folder = data_file(f"voxelpose_fixtures/{name}/actorsGT.mat").parent
-    result = evaluation.run(config, variables, name, data_dir=folder)
-    np.testing.assert_allclose(result["pcp_average"], recorded["pcp_average"], rtol=1e-6)
-    np.testing.assert_allclose(result["mpjpe_mm"], recorded["mpjpe_mm"], rtol=1e-5)
+    if name == "panoptic":  # the 40-frame sample with GT 2D input and GT roots
+        folder = data_file("panoptic/160906_band1/calibration_160906_band1.json").parent.parent
+        result = evaluation.run(config, variables, name, data_dir=folder)
+        for k in ("ap_50", "ap_100", "ap_150", "recall_500", "mpjpe_500_mm"):
+            np.testing.assert_allclose(result[k], recorded[k], rtol=1e-5, err_msg=k)
+    else:  # the VoxelPose fixture with its real detections
+        folder = data_file(f"voxelpose_fixtures/{name}/actorsGT.mat").parent
+        result = evaluation.run(config, variables, name, data_dir=folder)
+        np.testing.assert_allclose(result["pcp_average"], recorded["pcp_average"], rtol=1e-6)
+        np.testing.assert_allclose(result["mpjpe_mm"], recorded["mpjpe_mm"], rtol=1e-5)
     assert (model_dir / "MODEL.md").is_file()
     size = sum(f.stat().st_size for f in model_dir.rglob("*") if f.is_file())
     assert size < 30 * 2**20, f"{model_dir} is {size / 2**20:.1f} MiB (limit 30)"
