@@ -22,6 +22,8 @@ def get_config(arg=None):
     c.space = common.ml_collections.ConfigDict(common.SPACES["builtin"])  # 8 x 8 x 2 m, 32x32x8
     c.cube.shape = (8, 8, 8)  # voxels over the 2000 mm cube (cpu-tiny head)
     c.model.head_preset = a.head
+    # Smooth soft-argmax start (see configs/common.apply_cpu_scale and RESULTS.md).
+    c.model.head_options = common.ml_collections.ConfigDict({"output_scale_init": 0.01})
     c.model.cpn_widths = (8, 16, 32, 32)
     c.model.cpn_front_kernel = 3
     c.model.max_proposals = 5
