@@ -111,7 +111,7 @@ def main():
     root.mkdir(parents=True, exist_ok=True)
     print(f"{len(todo)} runs to do: {', '.join(f'{v}_s{s}' for v, s in todo)}", flush=True)
 
-    running = {}  # cpu -> (name, Popen, log file, t0)
+    running = {}  # cpu -> (variant, seed, Popen, log file, t0)
     queue = list(todo)
     while queue or running:
         for cpu in cpus:
@@ -126,12 +126,13 @@ def main():
                 command = ["taskset", "-c", cpu] + command
             log = open(workdir / "train.log", "a")
             print(f"[{time.strftime('%H:%M:%S')}] start {name} (cpu {cpu})", flush=True)
-            running[cpu] = (name, subprocess.Popen(command, stdout=log, stderr=log, cwd=REPO),
-                            log, time.perf_counter())
+            running[cpu] = (variant, seed, subprocess.Popen(
+                command, stdout=log, stderr=log, cwd=REPO), log, time.perf_counter())
         time.sleep(5)
-        for cpu, (name, proc, log, t0) in list(running.items()):
+        for cpu, (variant, seed, proc, log, t0) in list(running.items()):
             if proc.poll() is None:
                 continue
+            name = f"{variant}_s{seed}"
             log.close()
             del running[cpu]
             if proc.returncode != 0:
@@ -139,8 +140,7 @@ def main():
                       f"{root / name / 'train.log'}", flush=True)
                 continue
             result = _evaluate(root / name, pathlib.Path(args.data_dir))
-            result.update(variant=name.rsplit("_s", 1)[0], seed=int(name.rsplit("_s", 1)[1]),
-                          description=DESCRIPTIONS[name.rsplit("_s", 1)[0]],
+            result.update(variant=variant, seed=seed, description=DESCRIPTIONS[variant],
                           train_wall_s=round(time.perf_counter() - t0, 1))
             results[name] = result
             out.parent.mkdir(parents=True, exist_ok=True)

@@ -19,7 +19,6 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-import ml_collections  # noqa: E402
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
@@ -29,7 +28,7 @@ from vtp_jax.training import experiment  # noqa: E402
 
 
 def _load(checkpoint: pathlib.Path):
-    config = ml_collections.ConfigDict(json.loads((checkpoint / "config.json").read_text()))
+    config = experiment.load_run_config(checkpoint)
     variables, step = experiment.restore_variables(config, checkpoint)
     return config, variables, step
 

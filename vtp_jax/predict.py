@@ -153,13 +153,12 @@ class Prediction:
 
 def load_run_config(checkpoint):
     """The ``config.json`` of a ``train.py`` run directory, as a ConfigDict."""
-    import ml_collections
+    from vtp_jax.training import experiment
 
-    path = pathlib.Path(checkpoint) / "config.json"
-    if not path.is_file():
-        raise PredictError(f"{path} not found: --checkpoint must be a train.py run directory "
-                           "(checkpoints/ and config.json)")
-    return ml_collections.ConfigDict(json.loads(path.read_text()))
+    try:
+        return experiment.load_run_config(checkpoint)
+    except experiment.ConfigError as error:  # same message, this module's error type
+        raise PredictError(f"--checkpoint: {error}") from error
 
 
 def load_cameras(calibration) -> dict[str, Camera]:
