@@ -5,7 +5,9 @@ Usage:
       [--json benchmarks/out/block.json]
 
 Times (median of ``--runs`` after warm-up, one jitted call each) the Sinkhorn attention
-op, LayerNorm, the feed-forward (LN + Dense + exact GELU + Dense) and one whole
+op, LayerNorm (Flax's with autodiff, and the model's ``vtp_jax.ops.layer_norm`` with its
+hand-written backward), the feed-forward (LN + Dense + exact GELU + Dense, and without
+the LN), the attention layer (Q/KV/out projections + op) and one whole
 ``SinkhornTransformerBlock`` at the ``cpu-small`` shape (L tokens, E channels, 2 heads,
 bucket 64), forward and forward + backward (gradient of a sum of squares with respect
 to inputs and parameters). A healthy backward costs about 2-3x its forward; the ratio
@@ -28,18 +30,21 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 import _timing  # noqa: E402
 
-from vtp_jax.models.attention import SinkhornTransformerBlock  # noqa: E402
+from vtp_jax.models.attention import (LayerNorm, SinkhornSelfAttention,  # noqa: E402
+                                      SinkhornTransformerBlock)
 from vtp_jax.ops.attention import sinkhorn_attention  # noqa: E402
 
 
 class _FeedForward(nn.Module):
-    """The block's FF half: LN, Dense(4E), exact GELU, Dense(E), residual."""
+    """The block's FF half: LN (the model's, or none), Dense(4E), exact GELU, Dense(E),
+    residual."""
 
     dim: int
+    norm: bool = True
 
     @nn.compact
     def __call__(self, x):
-        h = nn.LayerNorm(epsilon=1e-5)(x)
+        h = LayerNorm(epsilon=1e-5)(x) if self.norm else x
         h = nn.gelu(nn.Dense(4 * self.dim)(h), approximate=False)
         return x + nn.Dense(self.dim)(h)
 
@@ -52,17 +57,22 @@ def _cases(tokens: int, dim: int, heads: int, bucket: int):
                for i in range(3))  # [L, H, D]
     attn = lambda q, k, v: sinkhorn_attention(q, k, v, bucket_size=bucket, key=key)  # noqa
     yield "sinkhorn attention op", attn, (q, k, v)
-    block = SinkhornTransformerBlock(dim, heads, attention_options=(("bucket_size", bucket),))
-    for name, module in (("LayerNorm", nn.LayerNorm(epsilon=1e-5)),
-                         ("feed-forward (LN+FF)", _FeedForward(dim)),
-                         ("transformer block", block)):
+    options = (("bucket_size", bucket),)
+    block = SinkhornTransformerBlock(dim, heads, attention_options=options)
+    layer = SinkhornSelfAttention(dim, heads, attention_options=options)
+    stochastic = ("attention layer (projections + op)", "transformer block")
+    for name, module in (("LayerNorm (flax.linen, autodiff)", nn.LayerNorm(epsilon=1e-5)),
+                         ("LayerNorm (vtp_jax, custom VJP)", LayerNorm(epsilon=1e-5)),
+                         ("Dense + GELU + Dense", _FeedForward(dim, norm=False)),
+                         ("feed-forward (LN + FF)", _FeedForward(dim)),
+                         (stochastic[0], layer), (stochastic[1], block)):
         rngs = {"params": key, "gumbel": key}
-        params = module.init(rngs, x) if name != "transformer block" else \
-            module.init(rngs, x, deterministic=True)
-        if name == "transformer block":
+        if name in stochastic:
+            params = module.init(rngs, x, deterministic=True)
             fn = lambda p, x, m=module: m.apply(p, x, deterministic=False,  # noqa: E731
                                                 rngs={"gumbel": key})
         else:
+            params = module.init(rngs, x)
             fn = module.apply
         yield name, fn, (params, x)
 

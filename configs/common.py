@@ -132,9 +132,15 @@ def synthetic_dataset_config(arg, *, dataset: str, input_wh, heatmap_wh, heads: 
     2 heads, bucket 128, convs before the embedding); ``voxelpose`` (the V2V PRN
     baseline at 64^3); ``cpu`` (CPU scale); ``pose_bank=PATH``; ``noise=0`` (no
     detector-like 2D noise); ``init_from=RUN_DIR`` (fine-tune every module from another
-    run, e.g. a model of another rig: fresh optimiser and a shorter fine-tuning schedule)."""
+    run, e.g. a model of another rig: fresh optimiser and a shorter fine-tuning schedule);
+    ``cpn_from=RUN_DIR`` (take the trained CPN of another run of this rig, frozen, and
+    train only a fresh pose head with the full schedule: a head variant without
+    retraining the CPN it does not depend on under ``gt_snapped`` proposals)."""
     a = parse_arg(arg, paper=False, cpu=False, voxelpose=False, pose_bank="", noise=True,
-                  init_from="")
+                  init_from="", cpn_from="")
+    if a.init_from and a.cpn_from:
+        raise ValueError(f"config arg {arg!r}: init_from and cpn_from exclude each other "
+                         "(init_from fine-tunes every module, cpn_from trains a new head)")
     c = base_config()
     c.data.rig = dataset
     c.data.scene = dataset
@@ -163,6 +169,10 @@ def synthetic_dataset_config(arg, *, dataset: str, input_wh, heatmap_wh, heads: 
         c.train.learning_rate = 2e-4 if a.cpu else 5e-5
         c.train.schedule = "warmup_cosine"
         c.train.warmup_steps = 50 if a.cpu else 500
+    if a.cpn_from:
+        c.train.init_from = a.cpn_from
+        c.train.init_modules = ("cpn",)
+        c.train.freeze = ("cpn",)
     return c
 
 

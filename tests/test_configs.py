@@ -11,7 +11,8 @@ VARIANTS = [(shelf, ""), (shelf, "paper"), (shelf, "cpu"), (shelf, "voxelpose"),
             (shelf, "cpu,voxelpose"), (campus, ""), (campus, "paper"), (campus, "cpu"),
             (panoptic, ""), (panoptic, "proposals"), (demo, ""), (smoke, ""),
             (smoke, "dataset=shelf"), (smoke, "dataset=campus"), (smoke, "dataset=panoptic"),
-            (panoptic, "cpu"), (shelf, "cpu,init_from=pretrained/campus")]
+            (panoptic, "cpu"), (shelf, "cpu,init_from=pretrained/campus"),
+            (campus, "cpu,cpn_from=pretrained/campus")]
 VARIANTS += [(campus_ablation, f"variant={v}") for v in campus_ablation.VARIANTS]
 
 
@@ -38,6 +39,15 @@ def test_fine_tune_and_ablation_variants_set_warm_starts():
     assert a.model.name == "voxelpose" and a.seed == 1 and tuple(a.train.freeze) == ("cpn",)
     assert tuple(a.train.init_modules) == ("cpn",) and a.train.init_from
     assert campus_ablation.get_config("variant=local").model.head_options.attention == "local"
+
+
+def test_cpn_from_trains_a_fresh_head_on_a_frozen_cpn_with_the_full_schedule():
+    c = campus.get_config("cpu,cpn_from=pretrained/campus")
+    assert c.train.init_from == "pretrained/campus"
+    assert tuple(c.train.init_modules) == ("cpn",) and tuple(c.train.freeze) == ("cpn",)
+    assert c.train.steps == campus.get_config("cpu").train.steps
+    with pytest.raises(ValueError, match="init_from and cpn_from"):
+        campus.get_config("cpu,init_from=a,cpn_from=b")
     with pytest.raises(ValueError, match="variant"):
         campus_ablation.get_config("variant=nope")
 

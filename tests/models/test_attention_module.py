@@ -127,3 +127,40 @@ def test_bad_inputs(getkey):
         layer.apply(params, x[0, :, :4], deterministic=True)
     with pytest.raises(ValueError, match="multiple of bucket_size=4"):
         layer.apply(params, x[0, :15], deterministic=True)
+
+
+def test_layer_norm_module_is_flax_layer_norm_with_its_parameters(getkey):
+    import flax.linen as nn
+
+    x = 2.0 * jax.random.normal(getkey(), (3, 10, 8)) + 1.0
+    ours, flax_ln = mattn.LayerNorm(epsilon=1e-5), nn.LayerNorm(epsilon=1e-5)
+    params = flax_ln.init(jax.random.key(0), x)
+    # same parameter tree, so checkpoints written with nn.LayerNorm load unchanged
+    assert jax.tree.structure(ours.init(jax.random.key(0), x)) == jax.tree.structure(params)
+    params = jax.tree.map(lambda p: p + jax.random.normal(getkey(), p.shape), params)
+    np.testing.assert_allclose(ours.apply(params, x), flax_ln.apply(params, x), atol=1e-5)
+    weights = jax.random.normal(getkey(), x.shape)
+    grad = lambda m: jax.grad(lambda p, x: jnp.sum(m.apply(p, x) * weights),  # noqa: E731
+                              argnums=(0, 1))(params, x)
+    for a, b in zip(jax.tree.leaves(grad(ours)), jax.tree.leaves(grad(flax_ln))):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_single_example_batch_equals_vmapped_path(getkey):
+    # B == 1 skips vmap (a speed path): same values and the same noise as vmap.
+    q, k, v = (jax.random.normal(getkey(), (1, 16, 2, 4)) for _ in range(3))
+    keys = jax.random.split(getkey(), 1)
+
+    def one(q, k, v, key):
+        return att.sinkhorn_attention(q, k, v, bucket_size=4, key=key)
+
+    np.testing.assert_allclose(mattn.per_example(one, q, k, v, keys),
+                               jax.vmap(one)(q, k, v, keys), atol=1e-6)
+    q2, k2, v2 = (jnp.concatenate([t, t]) for t in (q, k, v))
+    keys2 = jnp.concatenate([keys, keys])
+    np.testing.assert_allclose(mattn.per_example(one, q2, k2, v2, keys2),
+                               jax.vmap(one)(q2, k2, v2, keys2), atol=1e-6)
+    det = lambda q, k, v, key: att.sinkhorn_attention(q, k, v, bucket_size=4,  # noqa: E731
+                                                      noise=False)
+    np.testing.assert_allclose(mattn.per_example(det, q, k, v, None),
+                               jax.vmap(det, in_axes=(0, 0, 0, None))(q, k, v, None), atol=1e-6)

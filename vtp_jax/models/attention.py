@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from vtp_jax.ops import attention as attention_ops
+from vtp_jax.ops.layer_norm import layer_norm
 
 
 # PyTorch nn.Linear default: kaiming_uniform(a=sqrt(5)) == U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
@@ -42,6 +43,30 @@ def _options(attention_options) -> dict:
     if isinstance(attention_options, Mapping):
         return dict(attention_options)
     return dict(tuple(attention_options))
+
+
+class LayerNorm(nn.Module):
+    """``flax.linen.LayerNorm`` (same parameters ``scale``/``bias``, same checkpoints) on
+    ``vtp_jax.ops.layer_norm``, whose hand-written backward is ~10x faster on CPU."""
+
+    epsilon: float = 1e-5
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        """x [..., C] -> [..., C]."""
+        channels = x.shape[-1]
+        scale = self.param("scale", nn.initializers.ones, (channels,), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, (channels,), jnp.float32)
+        return layer_norm(x, scale.astype(x.dtype), bias.astype(x.dtype), self.epsilon)
+
+
+def per_example(fn: Callable, q, k, v, keys):
+    """``jax.vmap(fn)(q, k, v, keys)`` over the leading axis; for a batch of one, the same
+    call without vmap, whose size-1 batch dimension turns every einsum of the op into a
+    batched dot (about 5 ms of a 17 ms forward + backward at L 4096, E 64 on CPU)."""
+    if q.shape[0] == 1:
+        return fn(q[0], k[0], v[0], None if keys is None else keys[0])[None]
+    return jax.vmap(fn)(q, k, v, keys)
 
 
 class SinkhornSelfAttention(nn.Module):
@@ -77,10 +102,13 @@ class SinkhornSelfAttention(nn.Module):
             )
         dim_head = self.dim_head or self.dim // self.heads
         inner = self.heads * dim_head
-        q = _dense(inner, self.dim, use_bias=False, name="to_q")(x)
-        kv = _dense(2 * inner, self.dim, use_bias=False, name="to_kv")(x)
+        # Projections on [B*L, dim] rows: XLA's CPU backward of a Dense over [B, L, dim]
+        # (two contracting dims for the kernel gradient) is slower than over a matrix.
+        rows = x.reshape(-1, self.dim)
+        q = _dense(inner, self.dim, use_bias=False, name="to_q")(rows)
+        kv = _dense(2 * inner, self.dim, use_bias=False, name="to_kv")(rows)
         k, v = jnp.split(kv, 2, axis=-1)  # torch chunk(2): first half keys
-        split_heads = lambda t: t.reshape(*t.shape[:-1], self.heads, dim_head)  # noqa: E731
+        split_heads = lambda t: t.reshape(*x.shape[:-1], self.heads, dim_head)  # noqa: E731
         q, k, v = map(split_heads, (q, k, v))  # [..., L, H, D]
 
         options = _options(self.attention_options)
@@ -104,11 +132,11 @@ class SinkhornSelfAttention(nn.Module):
 
         if x.ndim == 3:
             keys = None if key is None else jax.random.split(key, x.shape[0])
-            out = jax.vmap(one)(q, k, v, keys)  # [B, L, H, D]
+            out = per_example(one, q, k, v, keys)  # [B, L, H, D]
         else:
             out = one(q, k, v, key)  # [L, H, D]
-        out = out.reshape(*out.shape[:-2], inner)
-        return _dense(self.dim, inner, use_bias=True, name="to_out")(out)
+        out = _dense(self.dim, inner, use_bias=True, name="to_out")(out.reshape(-1, inner))
+        return out.reshape(x.shape)
 
     def _wants_key(self, options: dict) -> bool:
         if callable(self.attention):
@@ -137,16 +165,18 @@ class SinkhornTransformerBlock(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array, *, deterministic: bool) -> jax.Array:
         """x [L, dim] or [B, L, dim] -> same shape."""
-        h = nn.LayerNorm(epsilon=1e-5, name="attn_norm")(x)
+        h = LayerNorm(epsilon=1e-5, name="attn_norm")(x)
         x = x + SinkhornSelfAttention(
             self.dim, self.heads, self.dim_head, self.attention, self.attention_options,
             name="attn",
         )(h, deterministic=deterministic)
-        h = nn.LayerNorm(epsilon=1e-5, name="ff_norm")(x)
+        # Token-wise layers on [B*L, dim] rows (see SinkhornSelfAttention).
+        rows = x.reshape(-1, self.dim)
+        h = LayerNorm(epsilon=1e-5, name="ff_norm")(rows)
         hidden = self.ff_mult * self.dim
         h = _dense(hidden, self.dim, use_bias=True, name="ff_in")(h)
         h = nn.gelu(h, approximate=False)
-        return x + _dense(self.dim, hidden, use_bias=True, name="ff_out")(h)
+        return (rows + _dense(self.dim, hidden, use_bias=True, name="ff_out")(h)).reshape(x.shape)
 
 
 class _RematBlock(SinkhornTransformerBlock):
