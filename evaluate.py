@@ -41,7 +41,6 @@ flags.mark_flags_as_required(["checkpoint"])
 
 def main(argv):
     del argv
-    import ml_collections
 
     from vtp_jax import evaluation
     from vtp_jax.training import checkpointing, experiment
@@ -52,10 +51,10 @@ def main(argv):
     ckpt = pathlib.Path(FLAGS.checkpoint)
     config = FLAGS.config
     if config is None:
-        path = ckpt / "config.json"
-        if not path.is_file():
-            sys.exit(f"evaluate.py: {path} not found; pass --config")
-        config = ml_collections.ConfigDict(json.loads(path.read_text()))
+        try:
+            config = experiment.load_run_config(ckpt)
+        except experiment.ConfigError as e:
+            sys.exit(f"evaluate.py: {e}; or pass --config")
     try:
         variables, step = experiment.restore_variables(config, ckpt)
     except checkpointing.CheckpointError as e:

@@ -14,6 +14,7 @@ single-core processes get more done than one process on two cores.
 """
 
 import argparse
+import functools
 import json
 import os
 import pathlib
@@ -62,6 +63,16 @@ def _train_command(variant, seed, steps, workdir):
             f"--workdir={workdir}"]
 
 
+@functools.cache
+def _restored_step(run_dir: str) -> int:
+    """The step a run's checkpoint restores to (once per invocation: every variant shares
+    the same CPN source)."""
+    from vtp_jax.training import experiment
+
+    _, step = experiment.restore_variables(experiment.load_run_config(run_dir), run_dir)
+    return step
+
+
 def _evaluate(workdir: pathlib.Path, data_dir: pathlib.Path) -> dict:
     import jax
     import numpy as np
@@ -78,10 +89,9 @@ def _evaluate(workdir: pathlib.Path, data_dir: pathlib.Path) -> dict:
     lines = [json.loads(x) for x in (workdir / "metrics.jsonl").read_text().splitlines()]
     rates = [x["steps_per_sec"] for x in lines if "steps_per_sec" in x]
     head_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(variables["params"]["head"]))
-    source = experiment.load_run_config(config.train.init_from)
-    _, source_step = experiment.restore_variables(source, config.train.init_from)
     return dict(result, checkpoint=str(workdir), checkpoint_step=step, head_params=head_params,
-                cpn_from=config.train.init_from, cpn_from_step=source_step,
+                cpn_from=config.train.init_from,
+                cpn_from_step=_restored_step(config.train.init_from),
                 train_steps_per_sec=float(np.median(rates)) if rates else None)
 
 

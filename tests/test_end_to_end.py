@@ -141,3 +141,11 @@ def test_warm_start_with_frozen_cpn_trains_only_the_head(trained, tmp_path):
     # The head was initialised fresh (not copied) and then trained.
     assert any(not np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(
         jax.tree.leaves(after["params"]["head"]), jax.tree.leaves(before["params"]["head"])))
+
+
+def test_evaluate_cli_missing_config_is_clear(tmp_path):
+    proc = subprocess.run([sys.executable, "evaluate.py", "--checkpoint", str(tmp_path)],
+                          cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0
+    assert f"{tmp_path / 'config.json'} not found" in proc.stderr
+    assert "pass --config" in proc.stderr and "Traceback" not in proc.stderr
