@@ -83,9 +83,9 @@ def _compile(fn, *args, donate=()):
     return compiled, time.perf_counter() - start
 
 
-def build_jax(preset: str, cubes_np, gt_np, forward_only: bool):
+def build_jax(preset: str, cubes_np, gt_np, forward_only: bool, matmul_dtype="float32"):
     """Compiled JAX forward/train step for one preset; returns (info, fwd_fn, train_fn)."""
-    head = vtp_head_preset(preset, NUM_JOINTS)
+    head = vtp_head_preset(preset, NUM_JOINTS, matmul_dtype=matmul_dtype)
     grid = VoxelGrid((0.0, 0.0, 0.0), CUBE_SIZE_MM, tuple(head.cube_shape))
     cubes, gt = jnp.asarray(cubes_np), jnp.asarray(gt_np)
     p = cubes.shape[0]
@@ -181,9 +181,12 @@ def bench_preset(preset, args, peaks):
     frameworks = ["jax", "torch"] if args.framework == "both" else [args.framework]
     built = {}
     for fw in frameworks:
-        builder = build_jax if fw == "jax" else build_torch
-        built[fw] = builder(preset, cubes, gt, args.forward_only)
+        if fw == "jax":
+            built[fw] = build_jax(preset, cubes, gt, args.forward_only, args.matmul_dtype)
+        else:
+            built[fw] = build_torch(preset, cubes, gt, args.forward_only)
     result = {"preset": preset, "batch": args.batch, "num_joints": NUM_JOINTS,
+              "jax_matmul_dtype": args.matmul_dtype,
               **{fw: built[fw][0] for fw in frameworks}}
     if len(frameworks) == 2:
         pj, pt = built["jax"][0]["params"], built["torch"][0]["params"]
@@ -245,6 +248,9 @@ def main():
     parser.add_argument("--matmul-runs", type=int, default=3,
                         help="timed 4096^2 matmuls per framework (0: skip)")
     parser.add_argument("--torch-threads", type=int, default=2)
+    parser.add_argument("--matmul-dtype", choices=("float32", "bfloat16"), default="float32",
+                        help="JAX head's Dense products (VTPHead.matmul_dtype); torch stays "
+                             "float32")
     parser.add_argument("--json", type=pathlib.Path, default=None)
     args = parser.parse_args()
     if args.runs < 1 or args.batch < 1:

@@ -39,6 +39,9 @@ VARIANTS = {
     "bucket96": {"bucket_size": 96},
     "local": {"attention": "local"},
     "dense": {"attention": "dense"},
+    # Not in the paper: the transformer's Dense products in bfloat16 (float32 sums), a
+    # speed option (benchmarks/RESULTS.md) whose accuracy cost this measures.
+    "bf16": {"matmul_dtype": "bfloat16"},
     "prn": None,  # the VoxelPose PRN baseline
 }
 
@@ -51,7 +54,8 @@ def get_config(arg=None):
                          f"one of {sorted(VARIANTS)}")
     prn = VARIANTS[a.variant] is None
     c = campus.get_config("cpu" + (",voxelpose" if prn else "")
-                          + (f",pose_bank={a.pose_bank}" if a.pose_bank else ""))
+                          + (f",pose_bank={a.pose_bank}" if a.pose_bank else "")
+                          + f",cpn_from={a.cpn_from}")
     c.seed = a.seed
     # Campus shows 3 people: 1-3 per training scene and 3 head slots (every slot costs
     # a head evaluation).
@@ -60,9 +64,6 @@ def get_config(arg=None):
     c.cube.shape = (12, 12, 12)  # voxels over the 2000 mm cube
     if not prn:
         c.model.head_options = common.ml_collections.ConfigDict({**BASE, **VARIANTS[a.variant]})
-    c.train.init_from = a.cpn_from
-    c.train.init_modules = ("cpn",)
-    c.train.freeze = ("cpn",)
     c.train.steps = a.steps
     c.train.warmup_steps = max(a.steps // 20, 1)
     c.train.eval_every = 0  # the script evaluates once, at the end

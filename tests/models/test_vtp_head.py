@@ -216,3 +216,36 @@ def test_output_scale_init_starts_the_soft_argmax_near_the_cube_centre():
         bn = variables["params"]["Conv3DBlock_3"]["MaskedBatchNorm_0"]["scale"]
         np.testing.assert_allclose(bn, scale, rtol=1e-6)
     assert dist[0.01] < 0.5 * dist[1.0], dist  # mm
+
+
+def test_bfloat16_matmuls_keep_parameters_and_stay_close_to_float32():
+    grid = VoxelGrid((0.0, 0.0, 0.0), (2000.0, 2000.0, 2000.0), (8, 8, 8))
+    cubes, _ = _blob_batch(grid, 2, jax.random.key(3))
+    valid = jnp.ones(2, bool)
+    heads = {d: vtp_head_preset("cpu-tiny", J, matmul_dtype=d) for d in ("float32", "bfloat16")}
+    variables = heads["float32"].init(jax.random.key(4), cubes, valid, train=False)
+    shapes = jax.eval_shape(lambda: heads["bfloat16"].init(jax.random.key(4), cubes, valid,
+                                                           train=False))
+    assert jax.tree.structure(shapes) == jax.tree.structure(variables)
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(shapes))
+    vol = {d: h.apply(variables, cubes, valid, train=False) for d, h in heads.items()}
+    scale = float(jnp.abs(vol["float32"]).max())
+    err = float(jnp.abs(vol["bfloat16"] - vol["float32"]).max())
+    assert 0.0 < err <= 0.02 * scale, (err, scale)  # rounded, and only by bf16 rounding
+
+    def loss(head):
+        def fn(params):
+            out, _ = head.apply({**variables, "params": params}, cubes, valid, train=True,
+                                mutable=["batch_stats"], rngs={"dropout": jax.random.key(5),
+                                                               "gumbel": jax.random.key(6)})
+            return jnp.mean(out)
+        return fn
+
+    g16 = jax.jit(jax.grad(loss(heads["bfloat16"])))(variables["params"])
+    g32 = jax.jit(jax.grad(loss(heads["float32"])))(variables["params"])
+    cos = sum(float(jnp.vdot(a, b)) for a, b in zip(jax.tree.leaves(g16), jax.tree.leaves(g32)))
+    norm = lambda t: sum(float(jnp.vdot(a, a)) for a in jax.tree.leaves(t)) ** 0.5  # noqa
+    assert cos / (norm(g16) * norm(g32)) > 0.99
+    with pytest.raises(ValueError, match="matmul_dtype must be one of"):
+        vtp_head_preset("cpu-tiny", J, matmul_dtype="fp8").init(jax.random.key(0), cubes, valid,
+                                                                train=False)

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 
 from vtp_jax.ops import attention as attention_ops
 from vtp_jax.ops.layer_norm import layer_norm
+from vtp_jax.ops.mixed_matmul import MATMUL_DTYPES, dense_dot_general
 
 
 # PyTorch nn.Linear default: kaiming_uniform(a=sqrt(5)) == U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
@@ -31,10 +32,14 @@ def torch_bias_init(fan_in: int):
     return init
 
 
-def _dense(features: int, fan_in: int, *, use_bias: bool, name: str) -> nn.Dense:
+def _dense(features: int, fan_in: int, *, use_bias: bool, name: str,
+           matmul_dtype: str = "float32") -> nn.Dense:
+    # float32 keeps Flax's own product; "bfloat16" routes it through the mixed-precision
+    # matmul (bfloat16 operands, float32 accumulation, also in the backward).
+    extra = {} if matmul_dtype == "float32" else {"dot_general": dense_dot_general(matmul_dtype)}
     return nn.Dense(
         features, use_bias=use_bias, kernel_init=torch_kernel_init,
-        bias_init=torch_bias_init(fan_in), name=name,
+        bias_init=torch_bias_init(fan_in), name=name, **extra,
     )
 
 
@@ -84,6 +89,8 @@ class SinkhornSelfAttention(nn.Module):
         (name, value) pairs, e.g. ``(("bucket_size", 120),)``). With
         ``sort_net="simple"`` the module owns the learned ``sort_weight`` [H, 2D, L/T]
         (N(0, 1) init as the library), so L is fixed at init.
+      matmul_dtype: "float32" | "bfloat16": the Q/KV/out projections' products
+        (``vtp_jax.ops.mixed_matmul``); the attention op itself stays float32.
     """
 
     dim: int
@@ -91,6 +98,7 @@ class SinkhornSelfAttention(nn.Module):
     dim_head: int | None = None
     attention: str | Callable = "sinkhorn"
     attention_options: Mapping | tuple = ()
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x: jax.Array, *, deterministic: bool) -> jax.Array:
@@ -100,13 +108,18 @@ class SinkhornSelfAttention(nn.Module):
                 f"SinkhornSelfAttention: x must be [L, {self.dim}] or [B, L, {self.dim}], "
                 f"got {x.shape}"
             )
+        if self.matmul_dtype not in MATMUL_DTYPES:
+            raise ValueError(f"SinkhornSelfAttention: matmul_dtype must be one of "
+                             f"{MATMUL_DTYPES}, got {self.matmul_dtype!r}")
         dim_head = self.dim_head or self.dim // self.heads
         inner = self.heads * dim_head
         # Projections on [B*L, dim] rows: XLA's CPU backward of a Dense over [B, L, dim]
         # (two contracting dims for the kernel gradient) is slower than over a matrix.
         rows = x.reshape(-1, self.dim)
-        q = _dense(inner, self.dim, use_bias=False, name="to_q")(rows)
-        kv = _dense(2 * inner, self.dim, use_bias=False, name="to_kv")(rows)
+        q = _dense(inner, self.dim, use_bias=False, name="to_q",
+                   matmul_dtype=self.matmul_dtype)(rows)
+        kv = _dense(2 * inner, self.dim, use_bias=False, name="to_kv",
+                    matmul_dtype=self.matmul_dtype)(rows)
         k, v = jnp.split(kv, 2, axis=-1)  # torch chunk(2): first half keys
         split_heads = lambda t: t.reshape(*x.shape[:-1], self.heads, dim_head)  # noqa: E731
         q, k, v = map(split_heads, (q, k, v))  # [..., L, H, D]
@@ -135,7 +148,8 @@ class SinkhornSelfAttention(nn.Module):
             out = per_example(one, q, k, v, keys)  # [B, L, H, D]
         else:
             out = one(q, k, v, key)  # [L, H, D]
-        out = _dense(self.dim, inner, use_bias=True, name="to_out")(out.reshape(-1, inner))
+        out = _dense(self.dim, inner, use_bias=True, name="to_out",
+                     matmul_dtype=self.matmul_dtype)(out.reshape(-1, inner))
         return out.reshape(x.shape)
 
     def _wants_key(self, options: dict) -> bool:
@@ -161,6 +175,7 @@ class SinkhornTransformerBlock(nn.Module):
     ff_mult: int = 4
     attention: str | Callable = "sinkhorn"
     attention_options: Mapping | tuple = ()
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x: jax.Array, *, deterministic: bool) -> jax.Array:
@@ -168,15 +183,18 @@ class SinkhornTransformerBlock(nn.Module):
         h = LayerNorm(epsilon=1e-5, name="attn_norm")(x)
         x = x + SinkhornSelfAttention(
             self.dim, self.heads, self.dim_head, self.attention, self.attention_options,
-            name="attn",
+            self.matmul_dtype, name="attn",
         )(h, deterministic=deterministic)
         # Token-wise layers on [B*L, dim] rows (see SinkhornSelfAttention).
         rows = x.reshape(-1, self.dim)
         h = LayerNorm(epsilon=1e-5, name="ff_norm")(rows)
         hidden = self.ff_mult * self.dim
-        h = _dense(hidden, self.dim, use_bias=True, name="ff_in")(h)
+        h = _dense(hidden, self.dim, use_bias=True, name="ff_in",
+                   matmul_dtype=self.matmul_dtype)(h)
         h = nn.gelu(h, approximate=False)
-        return (rows + _dense(self.dim, hidden, use_bias=True, name="ff_out")(h)).reshape(x.shape)
+        out = _dense(self.dim, hidden, use_bias=True, name="ff_out",
+                     matmul_dtype=self.matmul_dtype)(h)
+        return (rows + out).reshape(x.shape)
 
 
 class _RematBlock(SinkhornTransformerBlock):
@@ -193,6 +211,7 @@ class SinkhornTransformer(nn.Module):
       depth: number of blocks (VTP: 1).
       remat: rematerialise each block in the backward pass (nn.remat), trading compute
         for activation memory (see PROTOCOLS 3.10).
+      matmul_dtype: "float32" (default) or "bfloat16" for the blocks' Dense products.
       Others: as ``SinkhornTransformerBlock``.
     """
 
@@ -204,12 +223,13 @@ class SinkhornTransformer(nn.Module):
     attention: str | Callable = "sinkhorn"
     attention_options: Mapping | tuple = ()
     remat: bool = False
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x: jax.Array, *, deterministic: bool) -> jax.Array:
         """x [L, dim] or [B, L, dim] -> same shape."""
         args = (self.dim, self.heads, self.dim_head, self.ff_mult, self.attention,
-                self.attention_options)
+                self.attention_options, self.matmul_dtype)
         for i in range(self.depth):
             if self.remat:
                 block = nn.remat(_RematBlock, static_argnums=(2,))(*args, name=f"block_{i}")

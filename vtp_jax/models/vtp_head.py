@@ -48,6 +48,7 @@ import jax.numpy as jnp
 
 from vtp_jax.models.attention import SinkhornTransformer
 from vtp_jax.models.layers import Conv3DBlock, Res3DBlock, torch_bias_init, torch_kernel_init
+from vtp_jax.ops.mixed_matmul import MATMUL_DTYPES, dense_dot_general
 
 
 BRANCHES = ("both", "conv", "transformer")
@@ -83,6 +84,11 @@ class VTPHead(nn.Module):
         noisy gradients. A small value (e.g. 0.01) starts it smooth, near the cube
         centre (the V2V PRN gets this from its N(0, 0.001) weights). Only the initial
         value changes; the parameters are the same.
+      matmul_dtype: "float32" (the released code's precision) or "bfloat16": the
+        embedding's and the transformer's Dense products take bfloat16 operands with
+        float32 accumulation, forward and backward (``vtp_jax.ops.mixed_matmul``; ~4x
+        the float32 rate on CPUs with AMX). Convolutions, attention op, BatchNorm and
+        soft-argmax stay float32; the parameters are float32 either way.
       bn_axis_name: forwarded to the masked BatchNorms.
     """
 
@@ -102,6 +108,7 @@ class VTPHead(nn.Module):
     stochastic_eval: bool = False
     remat: bool = False
     output_scale_init: float = 1.0
+    matmul_dtype: str = "float32"
     bn_axis_name: str | None = None
 
     def _attention_options(self) -> dict[str, Any]:
@@ -121,9 +128,12 @@ class VTPHead(nn.Module):
     def _transformer_branch(self, x, train):
         p = x.shape[0]
         length = math.prod(self.cube_shape)
-        x = nn.Dense(self.embed_dim, kernel_init=torch_kernel_init(),
-                     bias_init=torch_bias_init(x.shape[-1]), name="embedding")(x)
-        tokens = x.reshape(p, length, self.embed_dim)  # [P, L, E], x slowest, z fastest
+        extra = ({} if self.matmul_dtype == "float32"
+                 else {"dot_general": dense_dot_general(self.matmul_dtype)})
+        rows = x.reshape(-1, x.shape[-1])  # [P*L, J]
+        rows = nn.Dense(self.embed_dim, kernel_init=torch_kernel_init(),
+                        bias_init=torch_bias_init(x.shape[-1]), name="embedding", **extra)(rows)
+        tokens = rows.reshape(p, length, self.embed_dim)  # [P, L, E], x slowest, z fastest
         pos = self.param("position_embedding", nn.initializers.zeros,
                          (length, self.embed_dim), jnp.float32)
         tokens = tokens + pos[None]  # [P, L, E]
@@ -131,7 +141,7 @@ class VTPHead(nn.Module):
         tokens = SinkhornTransformer(
             depth=self.depth, dim=self.embed_dim, heads=self.heads, attention=self.attention,
             attention_options=self._attention_options(), remat=self.remat,
-            name="transformer")(tokens, deterministic=not (train or self.stochastic_eval))
+            matmul_dtype=self.matmul_dtype, name="transformer")(tokens, deterministic=not (train or self.stochastic_eval))
         return tokens.reshape(p, *self.cube_shape, self.embed_dim)  # [P, X, Y, Z, E]
 
     @nn.compact
@@ -159,6 +169,9 @@ class VTPHead(nn.Module):
         if self.branches not in BRANCHES:
             raise ValueError(f"VTPHead (vtp_jax/models/vtp_head.py): branches must be one of "
                              f"{BRANCHES}, got {self.branches!r}")
+        if self.matmul_dtype not in MATMUL_DTYPES:
+            raise ValueError(f"VTPHead (vtp_jax/models/vtp_head.py): matmul_dtype must be one "
+                             f"of {MATMUL_DTYPES}, got {self.matmul_dtype!r}")
         features = []
         if self.branches != "transformer" or self.convs_before_embedding:
             conv = self._conv_branch(cubes, valid, train)  # [P, X, Y, Z, C2]
