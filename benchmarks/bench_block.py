@@ -30,7 +30,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 import _timing  # noqa: E402
 
-from vtp_jax.models.attention import (LayerNorm, SinkhornSelfAttention,  # noqa: E402
+from vtp_jax.models.attention import (LayerNorm, SinkhornSelfAttention, gelu,  # noqa: E402
                                       SinkhornTransformerBlock)
 from vtp_jax.ops.attention import sinkhorn_attention  # noqa: E402
 
@@ -45,7 +45,7 @@ class _FeedForward(nn.Module):
     @nn.compact
     def __call__(self, x):
         h = LayerNorm(epsilon=1e-5)(x) if self.norm else x
-        h = nn.gelu(nn.Dense(4 * self.dim)(h), approximate=False)
+        h = gelu(nn.Dense(4 * self.dim)(h))
         return x + nn.Dense(self.dim)(h)
 
 

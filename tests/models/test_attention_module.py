@@ -164,3 +164,17 @@ def test_single_example_batch_equals_vmapped_path(getkey):
                                                       noise=False)
     np.testing.assert_allclose(mattn.per_example(det, q, k, v, None),
                                jax.vmap(det, in_axes=(0, 0, 0, None))(q, k, v, None), atol=1e-6)
+
+
+def test_gelu_is_the_exact_erf_gelu():
+    import scipy.special
+
+    x = np.linspace(-8.0, 8.0, 2001, dtype=np.float32)
+    expected = 0.5 * x.astype(np.float64) * (1 + scipy.special.erf(x / np.sqrt(2.0)))
+    np.testing.assert_allclose(mattn.gelu(jnp.asarray(x)), expected, atol=2e-6, rtol=1e-6)
+    np.testing.assert_allclose(mattn.gelu(jnp.asarray(x)), jax.nn.gelu(x, approximate=False),
+                               atol=2e-6)
+    with jax.enable_x64(True):
+        from jax.test_util import check_grads
+        check_grads(mattn.gelu, (jnp.linspace(-4.0, 4.0, 17, dtype=jnp.float64),), order=2,
+                    atol=1e-6, rtol=1e-6)
