@@ -7,7 +7,8 @@ import pytest
 from jax import lax
 from jax.test_util import check_grads
 
-from vtp_jax.ops.conv3d import conv_general_dilated
+from vtp_jax.ops.conv3d import (MATMUL_MIN_CHANNELS, conv3d_matmuls, conv_general_dilated,
+                                conv_general_dilated_in)
 
 
 DN = ("NDHWC", "DHWIO", "NDHWC")
@@ -78,3 +79,48 @@ def test_conv_transpose_2x_matches_flax(getkey):
     with jax.enable_x64(True):
         check_grads(conv_transpose_2x, (x.astype(jnp.float64), kernel.astype(jnp.float64)),
                     order=2, modes=("fwd", "rev"))
+
+
+def _bf16_reference(x, w, padding):
+    """The float32 convolution of the bfloat16-rounded operands (what the products see)."""
+    r = lambda t: t.astype(jnp.bfloat16).astype(jnp.float32)  # noqa: E731
+    return _reference(r(x), r(w), padding)
+
+
+@pytest.mark.parametrize("kernel", [(3, 3, 3), (1, 1, 1), (3, 1, 5)])
+@pytest.mark.parametrize("padding", ["SAME", "VALID", ((1, 2), (0, 1), (2, 0))])
+def test_matmul_conv_matches_lax(getkey, kernel, padding):
+    x = jax.random.normal(getkey(), (2, 9, 8, 7, 5))
+    w = jax.random.normal(getkey(), kernel + (5, 4))
+    f32 = conv3d_matmuls(x, w, padding, dtype="float32")
+    np.testing.assert_allclose(f32, _reference(x, w, padding), rtol=1e-4, atol=1e-4)
+    bf16 = jax.jit(lambda x, w: conv3d_matmuls(x, w, padding))(x, w)
+    np.testing.assert_allclose(bf16, _bf16_reference(x, w, padding), rtol=1e-4, atol=1e-4)
+
+
+def test_matmul_conv_grads_vmap_and_switch(getkey):
+    x = jax.random.normal(getkey(), (2, 6, 5, 4, 3))
+    w = jax.random.normal(getkey(), (3, 3, 3, 3, 4))
+    loss = lambda f: lambda x, w: jnp.sum(jnp.sin(f(x, w)))  # noqa: E731
+    with jax.enable_x64(True):
+        x64, w64 = (jnp.asarray(np.asarray(t), jnp.float64) for t in (x, w))
+        check_grads(lambda x, w: conv3d_matmuls(x, w, "SAME", dtype="float32"), (x64, w64),
+                    order=1, modes=["rev"], atol=1e-5, rtol=1e-5)
+    g16 = jax.jit(jax.grad(loss(lambda x, w: conv3d_matmuls(x, w)), argnums=(0, 1)))(x, w)
+    g32 = jax.grad(loss(lambda x, w: _reference(x, w, "SAME")), argnums=(0, 1))(x, w)
+    for a, b in zip(g16, g32):
+        assert float(jnp.abs(a - b).max()) <= 0.03 * float(jnp.abs(b).max())
+    batched = jax.vmap(lambda x: conv3d_matmuls(x[None], w)[0])(x)
+    np.testing.assert_allclose(batched, conv3d_matmuls(x, w), atol=1e-5)
+    # float32 keeps the z-unfold conv; bfloat16 takes the products only for wide convs
+    assert conv_general_dilated_in("float32") is conv_general_dilated
+    conv = conv_general_dilated_in("bfloat16")
+    narrow = conv(x, w, (1, 1, 1), "SAME", dimension_numbers=DN)
+    np.testing.assert_allclose(narrow, _reference(x, w, "SAME"), rtol=1e-4, atol=1e-4)
+    wide_x = jax.random.normal(getkey(), (1, 3, 3, 3, MATMUL_MIN_CHANNELS))
+    wide_w = jax.random.normal(getkey(), (3, 3, 3, MATMUL_MIN_CHANNELS, MATMUL_MIN_CHANNELS))
+    wide = conv(wide_x, wide_w, (1, 1, 1), "SAME", dimension_numbers=DN)
+    np.testing.assert_allclose(wide, _bf16_reference(wide_x, wide_w, "SAME"), rtol=1e-3,
+                               atol=1e-3)
+    with pytest.raises(ValueError, match="must have C = 3"):
+        conv3d_matmuls(x, jnp.ones((3, 3, 3, 4, 4)))

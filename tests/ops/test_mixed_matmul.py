@@ -77,7 +77,7 @@ def test_vmap_equals_loop(operands):
 @pytest.mark.parametrize("shape", [(40, 24), (7, 17), (1, 64), (27, 1)])
 def test_materialised_transpose_is_the_transpose(shape, getkey):
     t = jax.random.normal(getkey(), shape)
-    np.testing.assert_array_equal(jax.jit(mm._transposed)(t), np.asarray(t).T)
+    np.testing.assert_array_equal(jax.jit(mm.materialised_transpose)(t), np.asarray(t).T)
 
 
 def test_bad_arguments_are_clear_errors(operands):

@@ -87,8 +87,10 @@ class VTPHead(nn.Module):
       matmul_dtype: "float32" (the released code's precision) or "bfloat16": the
         embedding's and the transformer's Dense products take bfloat16 operands with
         float32 accumulation, forward and backward (``vtp_jax.ops.mixed_matmul``; ~4x
-        the float32 rate on CPUs with AMX). Convolutions, attention op, BatchNorm and
-        soft-argmax stay float32; the parameters are float32 either way.
+        the float32 rate on CPUs with AMX), and so do the convolutions with at least
+        ``vtp_jax.ops.conv3d.MATMUL_MIN_CHANNELS`` input and output channels (the
+        128 -> 256 conv of the released branch). The other convolutions, the attention
+        op, BatchNorm and the soft-argmax stay float32; parameters are float32 either way.
       bn_axis_name: forwarded to the masked BatchNorms.
     """
 
@@ -118,7 +120,8 @@ class VTPHead(nn.Module):
         return options
 
     def _conv_branch(self, x, valid, train):
-        kw = dict(weight_init="torch", bn_axis_name=self.bn_axis_name)
+        kw = dict(weight_init="torch", bn_axis_name=self.bn_axis_name,
+                  matmul_dtype=self.matmul_dtype)
         c1, c2 = self.conv_widths
         if self.paper_residual_block:
             return Res3DBlock(c2, **kw)(x, valid, train=train)
@@ -181,7 +184,8 @@ class VTPHead(nn.Module):
             source = conv if self.convs_before_embedding else cubes
             features.append(self._transformer_branch(source, train))  # [P, X, Y, Z, E]
         x = jnp.concatenate(features, axis=-1)  # [P, X, Y, Z, C2 + E]
-        kw = dict(weight_init="torch", bn_axis_name=self.bn_axis_name)
+        kw = dict(weight_init="torch", bn_axis_name=self.bn_axis_name,
+                  matmul_dtype=self.matmul_dtype)
         x = Conv3DBlock(self.num_joints, 3, **kw)(x, valid, train=train)
         x = Conv3DBlock(self.num_joints, 3, bn_scale_init=self.output_scale_init, **kw)(
             x, valid, train=train)

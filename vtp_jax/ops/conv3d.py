@@ -94,3 +94,78 @@ def conv_transpose_2x(x, kernel):
     y = jnp.einsum("bxyzc,ijkco->bxiyjzko", x, kernel[::-1, ::-1, ::-1])  # [B,X,2,Y,2,Z,2,O]
     b, nx, _, ny, _, nz, _, o = y.shape
     return y.reshape(b, 2 * nx, 2 * ny, 2 * nz, o)
+
+
+def conv3d_matmuls(lhs, rhs, padding="SAME", *, dtype: str = "bfloat16"):
+    """Stride-1 3D convolution as k matrix products through ``mixed_matmul.matmul``.
+
+    Why: XLA's CPU convolutions run in float32 only (a bfloat16 conv is no faster), while
+    its bfloat16 matmuls with float32 sums use AMX at ~4x the float32 rate. Unfolding the
+    y and z taps into channels, ``[B, X+2p, Y, Z, ky*kz*C]``, leaves the x taps: the conv
+    is then ``sum_i u[:, i:i+X] @ W[i]`` over kx products of [B*X*Y*Z, ky*kz*C] x
+    [ky*kz*C, O]. Backward: autodiff of the unfold (slices, pads, adds in float32) and
+    the custom VJP of ``matmul`` for the products. The unfold buffer is ky*kz times the
+    input (float32), the price of the faster products.
+
+    Note: B batch, X Y Z spatial, C input and O output channels.
+
+    Args:
+      lhs: [B, X, Y, Z, C].
+      rhs: [kx, ky, kz, C, O] (DHWIO, as ``flax.linen.Conv``).
+      padding: "SAME", "VALID" or ((lo, hi),) * 3.
+      dtype: "bfloat16" or "float32" for the products (``mixed_matmul.MATMUL_DTYPES``).
+
+    Returns:
+      [B, X', Y', Z', O] float32.
+    """
+    from vtp_jax.ops.mixed_matmul import matmul
+
+    b, x, y, z, c = lhs.shape
+    kx, ky, kz, c_in, o = rhs.shape
+    if c_in != c:
+        raise ValueError(f"conv3d_matmuls (vtp_jax/ops/conv3d.py): rhs [kx, ky, kz, C, O] must "
+                         f"have C = {c} (lhs channels), got rhs {rhs.shape}")
+    if isinstance(padding, str):
+        padding = lax.padtype_to_pads((x, y, z), (kx, ky, kz), (1, 1, 1), padding)
+    padding = [tuple(p) for p in padding]
+    padded = jnp.pad(lhs, ((0, 0), *padding, (0, 0)))
+    x_out, y_out, z_out = (n + lo + hi - k + 1 for n, (lo, hi), k in
+                           zip((x, y, z), padding, (kx, ky, kz)))
+    # (ky, kz, C) channel order to match rhs[i].reshape(ky * kz * C, O)
+    unfolded = jnp.concatenate([padded[:, :, j:j + y_out, l:l + z_out]
+                                for j in range(ky) for l in range(kz)], axis=-1)
+    out = None
+    for i in range(kx):
+        rows = unfolded[:, i:i + x_out].reshape(-1, ky * kz * c)  # [B*X'*Y'*Z', ky*kz*C]
+        term = matmul(rows, rhs[i].reshape(ky * kz * c, o), dtype=dtype)
+        out = term if out is None else out + term
+    return out.reshape(b, x_out, y_out, z_out, o)
+
+
+# Below this many input and output channels the unfold costs more than the bfloat16
+# products save (one core, fwd + bwd: 128 -> 256 at 30^3 2983 -> 1506 ms, but 512 -> 17
+# 1765 -> 3246 ms and 32 -> 64 at 5 x 16^3 114 -> 100 ms with a 2x slower forward).
+MATMUL_MIN_CHANNELS = 128
+
+
+def conv_general_dilated_in(dtype: str):
+    """A ``conv_general_dilated`` for ``flax.linen.Conv``: ``conv_general_dilated``
+    (float32) or, for "bfloat16", ``conv3d_matmuls`` on the NDHWC stride-1 case with at
+    least ``MATMUL_MIN_CHANNELS`` input and output channels (float32 otherwise)."""
+    if dtype == "float32":
+        return conv_general_dilated
+
+    def conv(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
+             dimension_numbers=None, feature_group_count=1, batch_group_count=1,
+             precision=None, preferred_element_type=None):
+        if not (lhs.ndim == 5 and _is_ndhwc(dimension_numbers) and _ones(window_strides)
+                and _ones(lhs_dilation) and _ones(rhs_dilation) and feature_group_count == 1
+                and batch_group_count == 1 and rhs.ndim == 5
+                and min(rhs.shape[3], rhs.shape[4]) >= MATMUL_MIN_CHANNELS):
+            return conv_general_dilated(
+                lhs, rhs, window_strides, padding, lhs_dilation, rhs_dilation,
+                dimension_numbers, feature_group_count, batch_group_count, precision,
+                preferred_element_type)
+        return conv3d_matmuls(lhs, rhs, padding, dtype=dtype)
+
+    return conv

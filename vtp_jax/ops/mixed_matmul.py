@@ -7,7 +7,7 @@ are in canonical layout (lhs contracting its last axis, rhs its first). Autodiff
 dot (a) computes the two backward products in float32 and (b) expresses them as dots of
 transposed operands, which the fast path does not take (x^T g: 207 ms vs 47 ms on
 [27000, 256] x [27000, 1024]). The custom VJP below rounds the cotangent to bfloat16 and
-materialises the transposes (see ``_transposed``), so all three products take the fast
+materialises the transposes (see ``materialised_transpose``), so all three products take the fast
 path.
 
 Numerics: the operands (and, in the backward, the cotangent) are rounded to bfloat16 (8
@@ -26,7 +26,7 @@ def _factor(n: int) -> int:
     return max((d for d in range(2, math.isqrt(n) + 1) if n % d == 0), default=1)
 
 
-def _transposed(t: jax.Array) -> jax.Array:
+def materialised_transpose(t: jax.Array) -> jax.Array:
     """``t.T`` for t [A, B], as an array XLA must materialise in row-major order.
 
     A plain transpose (even behind an optimisation barrier, which the CPU pipeline
@@ -56,8 +56,8 @@ def _bf16_forward(x, w):
 def _bf16_backward(residuals, g):
     x16, w16, x_like, w_like = residuals
     g16 = g.astype(jnp.bfloat16)
-    dx = _dot(g16, _transposed(w16))  # [N, M] @ [M, K]
-    dw = _dot(_transposed(x16), g16)  # [K, N] @ [N, M]
+    dx = _dot(g16, materialised_transpose(w16))  # [N, M] @ [M, K]
+    dw = _dot(materialised_transpose(x16), g16)  # [K, N] @ [N, M]
     return dx.astype(x_like.dtype), dw.astype(w_like.dtype)
 
 _bf16_matmul.defvjp(_bf16_forward, _bf16_backward)
