@@ -190,8 +190,7 @@ def apply_cpu_scale(c, *, voxelpose: bool = False) -> None:
         c.model.head_preset = "cpu-small"
         # Start the beta = 100 soft-argmax smooth instead of as an argmax (the released
         # init): at 600 steps a head reaches Campus PCP ~77 instead of ~32
-        # (RESULTS.md ablations). The shipped models predate this (their config.json
-        # has the released 1.0).
+        # (RESULTS.md ablations).
         c.model.head_options = ml_collections.ConfigDict({"output_scale_init": 0.01})
     c.data.num_people = (1, 5)
     c.data.max_people = 5

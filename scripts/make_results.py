@@ -192,9 +192,12 @@ def _ablation_table(path: pathlib.Path) -> list[str]:
                   f"{first_l1('prn'):.0f} mm for the PRN, whose N(0, 0.001) weights start it "
                   f"at the cube centre, and {first_l1('both'):.0f} mm with the smooth start) "
                   "and learns slowly; initialising that scale at 0.01 "
-                  "(`output_scale_init`) removes the gap. The shipped Campus and Shelf models "
-                  "were trained before this finding, with the released initialisation; the "
-                  "Panoptic model and the CPU configs now use 0.01."]
+                  "(`output_scale_init`) removes the gap. The CPU configs and the shipped "
+                  "models use 0.01."]
+    if "bf16" in by_variant:
+        lines += ["", f"Mixed precision (`bf16`: the transformer's Dense products in bfloat16 "
+                  f"with float32 sums): PCP {mean_pcp('bf16'):.1f} against "
+                  f"{mean_pcp('both'):.1f} in float32 at the same budget."]
     return lines + [""]
 
 
