@@ -30,7 +30,7 @@ from configs import campus_ablation  # noqa: E402
 MAIN = ("both", "prn", "released_init")
 # Every variant but bucket 96: 12 runs of 600 steps.
 DEFAULT_VARIANTS = ("both", "prn", "released_init", "cnn_only", "transformer_only", "emb32", "emb128",
-                    "heads4", "bucket24", "local", "dense")
+                    "heads4", "bucket24", "bucket96", "local", "dense", "bf16")
 DESCRIPTIONS = {
     "both": "conv + transformer branches (cpu-small at 12^3: E 64, 2 heads, bucket 48, "
             "Sinkhorn; last BN scale init 0.01)",
@@ -44,6 +44,7 @@ DESCRIPTIONS = {
     "bucket96": "bucket 96 (18 buckets)",
     "local": "local (unsorted) bucket attention",
     "dense": "dense attention over all 1728 tokens",
+    "bf16": "both, Dense products in bfloat16 (float32 sums)",
     "prn": "VoxelPose PRN (V2V) head instead of VTP",
 }
 

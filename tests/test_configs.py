@@ -107,3 +107,17 @@ def test_nan_heatmap_is_a_clear_error():
         evaluation.predict_batches(None, None, heatmaps, 2)
     with pytest.raises(evaluation.HeatmapError, match=r"\[F, V, J, H, W\]"):
         evaluation.predict_batches(None, None, heatmaps[0], 2)
+
+
+def test_ablation_script_describes_and_plans_every_variant():
+    import importlib.util
+    import pathlib
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "scripts" / "ablations.py"
+    spec = importlib.util.spec_from_file_location("ablations_script", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    assert set(script.DESCRIPTIONS) == set(campus_ablation.VARIANTS)
+    assert set(script.DEFAULT_VARIANTS) <= set(campus_ablation.VARIANTS)
+    plan = script.plan(["both", "emb32"], [0, 1])
+    assert plan == [("both", 0), ("both", 1), ("emb32", 0)]
