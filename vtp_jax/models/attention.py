@@ -34,12 +34,10 @@ def torch_bias_init(fan_in: int):
 
 def _dense(features: int, fan_in: int, *, use_bias: bool, name: str,
            matmul_dtype: str = "float32") -> nn.Dense:
-    # float32 keeps Flax's own product; "bfloat16" routes it through the mixed-precision
-    # matmul (bfloat16 operands, float32 accumulation, also in the backward).
-    extra = {} if matmul_dtype == "float32" else {"dot_general": dense_dot_general(matmul_dtype)}
     return nn.Dense(
         features, use_bias=use_bias, kernel_init=torch_kernel_init,
-        bias_init=torch_bias_init(fan_in), name=name, **extra,
+        bias_init=torch_bias_init(fan_in), name=name,
+        dot_general=dense_dot_general(matmul_dtype),
     )
 
 

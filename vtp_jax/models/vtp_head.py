@@ -131,11 +131,10 @@ class VTPHead(nn.Module):
     def _transformer_branch(self, x, train):
         p = x.shape[0]
         length = math.prod(self.cube_shape)
-        extra = ({} if self.matmul_dtype == "float32"
-                 else {"dot_general": dense_dot_general(self.matmul_dtype)})
         rows = x.reshape(-1, x.shape[-1])  # [P*L, J]
         rows = nn.Dense(self.embed_dim, kernel_init=torch_kernel_init(),
-                        bias_init=torch_bias_init(x.shape[-1]), name="embedding", **extra)(rows)
+                        bias_init=torch_bias_init(x.shape[-1]), name="embedding",
+                        dot_general=dense_dot_general(self.matmul_dtype))(rows)
         tokens = rows.reshape(p, length, self.embed_dim)  # [P, L, E], x slowest, z fastest
         pos = self.param("position_embedding", nn.initializers.zeros,
                          (length, self.embed_dim), jnp.float32)

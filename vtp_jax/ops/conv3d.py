@@ -17,6 +17,8 @@ one feature group); anything else falls through to ``lax.conv_general_dilated``.
 import jax.numpy as jnp
 from jax import lax
 
+from vtp_jax.ops.mixed_matmul import matmul
+
 
 _NDHWC = lax.ConvDimensionNumbers(lhs_spec=(0, 4, 1, 2, 3), rhs_spec=(4, 3, 0, 1, 2),
                                   out_spec=(0, 4, 1, 2, 3))
@@ -118,8 +120,6 @@ def conv3d_matmuls(lhs, rhs, padding="SAME", *, dtype: str = "bfloat16"):
     Returns:
       [B, X', Y', Z', O] float32.
     """
-    from vtp_jax.ops.mixed_matmul import matmul
-
     b, x, y, z, c = lhs.shape
     kx, ky, kz, c_in, o = rhs.shape
     if c_in != c:

@@ -88,9 +88,12 @@ def matmul(x: jax.Array, w: jax.Array, *, dtype: str = "float32") -> jax.Array:
     return _bf16_matmul(rows, w).reshape(*x.shape[:-1], w.shape[1])
 
 def dense_dot_general(dtype: str):
-    """A ``dot_general`` for ``flax.linen.Dense`` that runs its product through
-    ``matmul(..., dtype=dtype)`` (Dense contracts the input's last axis with the kernel's
-    first, the only pattern supported)."""
+    """A ``dot_general`` for ``flax.linen.Dense``: Flax's own ``lax.dot_general`` for
+    "float32", else one that runs the product through ``matmul(..., dtype=dtype)``
+    (Dense contracts the input's last axis with the kernel's first, the only pattern
+    supported)."""
+    if dtype == "float32":
+        return jax.lax.dot_general
 
     def dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None,
                     **unused):
