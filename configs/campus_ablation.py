@@ -9,6 +9,8 @@ same synthetic Campus scenes (``campus.py:cpu``, detector-like noise on), on top
 shared Cuboid Proposal Network taken from ``cpn_from`` (the shipped Campus model, itself
 trained on synthetic scenes only) and frozen, so variants differ in the head alone.
 ``seed`` changes the head's initialisation and the synthetic scene stream together.
+The body-shape augmentation (``vtp_jax.data.body_shape``) stays off: the table's runs
+predate it, and this keeps them reproducible.
 Scale: a 12^3 cube over 2000 mm (182 mm voxels; the shipped models use 16^3) and 600
 steps, so that 12 runs fit in about an hour and a half on 2 cores (the frozen CPN is
 not even run in training: proposals are GT roots snapped to its grid). 400-step runs at
@@ -55,7 +57,7 @@ def get_config(arg=None):
     prn = VARIANTS[a.variant] is None
     c = campus.get_config("cpu" + (",voxelpose" if prn else "")
                           + (f",pose_bank={a.pose_bank}" if a.pose_bank else "")
-                          + f",cpn_from={a.cpn_from}")
+                          + f",cpn_from={a.cpn_from},body_shape=0")
     c.seed = a.seed
     # Campus shows 3 people: 1-3 per training scene and 3 head slots (every slot costs
     # a head evaluation).

@@ -74,6 +74,12 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.noise = ml_collections.ConfigDict(dict(
         enabled=False, jitter_std_px=2.0, missed_joint_prob=0.02, limb_swap_prob=0.02,
         partial_person_prob=0.03, false_positive_prob=0.05))
+    # Per-person torso / neck / leg / height scale factors (lo, hi) drawn for synthetic scenes
+    # (vtp_jax/data/body_shape.py; not in the reference): off by default, on for the
+    # Shelf/Campus configs, whose test people are not shaped like the mocap skeletons.
+    c.data.body_shape = ml_collections.ConfigDict(dict(
+        enabled=False, height_scale=(0.9, 1.15), torso_scale=(0.95, 1.6),
+        neck_scale=(1.0, 2.2), leg_scale=(0.9, 1.3)))
 
     c.space = ml_collections.ConfigDict(SPACES["shelf"])
 
@@ -87,6 +93,9 @@ def base_config() -> ml_collections.ConfigDict:
     c.model.head_options = ml_collections.ConfigDict()  # VTPHead keyword overrides
     c.model.cpn_widths = (16, 32, 64, 128)
     c.model.cpn_front_kernel = 7  # voxels; the reference V2V's k7 front conv
+    # Proposal centres: "none" = CPN grid nodes (the reference); "gaussian" = sub-voxel
+    # peaks of the root volume (vtp_jax/ops/nms3d.refine_peaks).
+    c.model.cpn_refine = "none"
     c.model.max_proposals = 10
     c.model.threshold = 0.1
     c.model.align_corners = True  # VoxelPose sampling; False = the released VTP's
@@ -131,13 +140,17 @@ def synthetic_dataset_config(arg, *, dataset: str, input_wh, heatmap_wh, heads: 
     test frames. ``arg`` variants: (default) the released VTP config; ``paper`` (32^3,
     2 heads, bucket 128, convs before the embedding); ``voxelpose`` (the V2V PRN
     baseline at 64^3); ``cpu`` (CPU scale); ``pose_bank=PATH``; ``noise=0`` (no
-    detector-like 2D noise); ``init_from=RUN_DIR`` (fine-tune every module from another
+    detector-like 2D noise); ``body_shape=0`` (the bank's body proportions unchanged, as
+    in the reference; default on, see ``vtp_jax.data.body_shape``); ``steps=N`` (override
+    the schedule's length); ``freeze_cpn`` (with ``init_from``: keep the source's CPN
+    as it is and fine-tune only the head; under ``gt_snapped`` proposals the frozen CPN
+    is not run in training at all); ``init_from=RUN_DIR`` (fine-tune every module from another
     run, e.g. a model of another rig: fresh optimiser and a shorter fine-tuning schedule);
     ``cpn_from=RUN_DIR`` (take the trained CPN of another run of this rig, frozen, and
     train only a fresh pose head with the full schedule: a head variant without
     retraining the CPN it does not depend on under ``gt_snapped`` proposals)."""
     a = parse_arg(arg, paper=False, cpu=False, voxelpose=False, pose_bank="", noise=True,
-                  init_from="", cpn_from="")
+                  body_shape=True, steps=0, init_from="", cpn_from="", freeze_cpn=False)
     if a.init_from and a.cpn_from:
         raise ValueError(f"config arg {arg!r}: init_from and cpn_from exclude each other "
                          "(init_from fine-tunes every module, cpn_from trains a new head)")
@@ -148,6 +161,7 @@ def synthetic_dataset_config(arg, *, dataset: str, input_wh, heatmap_wh, heads: 
     c.data.heatmap_wh = tuple(heatmap_wh)  # px
     c.data.pose_source = a.pose_bank or "procedural"
     c.data.noise.enabled = a.noise
+    c.data.body_shape.enabled = a.body_shape
     c.space = ml_collections.ConfigDict(SPACES[dataset])
     c.eval.dataset = dataset
     c.model.head_options = ml_collections.ConfigDict({"heads": heads})
@@ -169,10 +183,17 @@ def synthetic_dataset_config(arg, *, dataset: str, input_wh, heatmap_wh, heads: 
         c.train.learning_rate = 2e-4 if a.cpu else 5e-5
         c.train.schedule = "warmup_cosine"
         c.train.warmup_steps = 50 if a.cpu else 500
+    if a.freeze_cpn:
+        if not a.init_from:
+            raise ValueError(f"config arg {arg!r}: freeze_cpn needs init_from (the run whose "
+                             "CPN is kept)")
+        c.train.freeze = ("cpn",)
     if a.cpn_from:
         c.train.init_from = a.cpn_from
         c.train.init_modules = ("cpn",)
         c.train.freeze = ("cpn",)
+    if a.steps:
+        c.train.steps = a.steps
     return c
 
 

@@ -12,7 +12,9 @@ VARIANTS = [(shelf, ""), (shelf, "paper"), (shelf, "cpu"), (shelf, "voxelpose"),
             (panoptic, ""), (panoptic, "proposals"), (demo, ""), (smoke, ""),
             (smoke, "dataset=shelf"), (smoke, "dataset=campus"), (smoke, "dataset=panoptic"),
             (panoptic, "cpu"), (shelf, "cpu,init_from=pretrained/campus"),
-            (campus, "cpu,cpn_from=pretrained/campus")]
+            (campus, "cpu,cpn_from=pretrained/campus"),
+            (campus, "cpu,init_from=pretrained/campus,freeze_cpn,steps=300"),
+            (shelf, "cpu,body_shape=0")]
 VARIANTS += [(campus_ablation, f"variant={v}") for v in campus_ablation.VARIANTS]
 
 
@@ -52,6 +54,39 @@ def test_cpn_from_trains_a_fresh_head_on_a_frozen_cpn_with_the_full_schedule():
         campus_ablation.get_config("variant=nope")
 
 
+def test_body_shape_is_on_for_shelf_and_campus_and_reaches_the_scene(data_dir):
+    from vtp_jax.data.body_shape import BodyShape
+
+    for module in (shelf, campus):
+        c = module.get_config("cpu")
+        assert c.data.body_shape.enabled
+        cameras, _ = experiment.build_cameras(c)
+        scene = experiment.build_scene(c, cameras, experiment.build_grids(c)[0])
+        assert scene.body_shape == BodyShape(
+            height_scale=tuple(c.data.body_shape.height_scale),
+            torso_scale=tuple(c.data.body_shape.torso_scale),
+            neck_scale=tuple(c.data.body_shape.neck_scale),
+            leg_scale=tuple(c.data.body_shape.leg_scale))
+        off = module.get_config("cpu,body_shape=0")
+        assert experiment.build_scene(off, cameras, experiment.build_grids(off)[0]).body_shape \
+            is None
+    # The ablation table's runs predate the augmentation: its config keeps it off.
+    assert not campus_ablation.get_config("variant=both").data.body_shape.enabled
+    assert not panoptic.get_config("cpu").data.body_shape.enabled
+    bad = campus.get_config("cpu")
+    bad.data.body_shape.torso_scale = (1.6, 0.9)
+    with pytest.raises(ConfigError, match="config.data.body_shape.*torso_scale"):
+        experiment.build_scene(bad, cameras, experiment.build_grids(bad)[0])
+
+
+def test_freeze_cpn_and_steps_overrides():
+    c = campus.get_config("cpu,init_from=runs/x,freeze_cpn,steps=300")
+    assert c.train.init_from == "runs/x" and tuple(c.train.freeze) == ("cpn",)
+    assert not c.train.init_modules and c.train.steps == 300
+    with pytest.raises(ValueError, match="freeze_cpn needs init_from"):
+        campus.get_config("cpu,freeze_cpn")
+
+
 def test_unknown_variant_is_an_error():
     with pytest.raises(ValueError, match="unknown"):
         shelf.get_config("papr")
@@ -75,6 +110,7 @@ def _broken(**changes):
     ({"model.name": "resnet"}, r"model.name"),
     ({"model.head_preset": "huge"}, r"model.head_preset"),
     ({"space.cpn_shape": (16, 16)}, r"space.cpn_shape"),
+    ({"model.cpn_refine": "parabola"}, r"model.cpn_refine.*gaussian"),
 ])
 def test_invalid_configs_name_the_field(changes, message):
     with pytest.raises(ConfigError, match=message):

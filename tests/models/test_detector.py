@@ -89,6 +89,28 @@ def test_cpn_shapes_and_single_compile(getkey):
     np.testing.assert_allclose(out.centers_mm, nodes, atol=1e-2)
 
 
+def test_cpn_refined_centres_are_the_refined_peaks_of_its_root_volume(getkey):
+    from vtp_jax.ops.nms3d import refine_peaks
+
+    heatmaps = _heatmaps(PEOPLE)
+    plain = CuboidProposalNet(grid=CAPTURE, input_wh=INPUT_WH, max_proposals=5,
+                              widths=TINY_V2V)
+    refined = plain.clone(refine="gaussian")
+    variables = plain.init(getkey(), heatmaps, CAMERAS, train=False)  # same parameters
+    a = jax.jit(lambda v: plain.apply(v, heatmaps, CAMERAS, train=False))(variables)
+    b = jax.jit(lambda v: refined.apply(v, heatmaps, CAMERAS, train=False))(variables)
+    np.testing.assert_array_equal(a.index, b.index)
+    np.testing.assert_array_equal(a.scores, b.scores)
+    expected = jax.vmap(CAPTURE.voxel_to_world)(refine_peaks(a.root_volume, a.index))
+    np.testing.assert_allclose(b.centers_mm, expected, atol=1e-3)
+    pitch = np.asarray(CAPTURE.pitch_mm)
+    assert np.all(np.abs(np.asarray(b.centers_mm - a.centers_mm)) <= pitch / 2 + 1e-3)
+    net = _net(cpn_refine="gaussian")
+    out = net.apply(net.init(getkey(), heatmaps, CAMERAS, train=False), heatmaps, CAMERAS,
+                    train=False)
+    assert out["centers_mm"].shape == (4, 3)
+
+
 def test_full_net_jit_train_and_eval(getkey):
     net = _net()
     heatmaps = _heatmaps(PEOPLE)

@@ -5,7 +5,8 @@ Follows the VoxelPose/VTP ``shelf_synthetic.py`` / ``campus_synthetic.py`` proto
 index))`` so any sample can be rebuilt alone:
 
 1. Draw the number of people uniformly in ``SceneConfig.num_people`` and that many
-   bank poses with replacement.
+   bank poses with replacement; optionally reshape each (``SceneConfig.body_shape``,
+   ``vtp_jax.data.body_shape``: torso, leg and height scales; not in the reference).
 2. Per person: a rotation theta ~ U(-180, 180) deg about the vertical axis through
    its mid-hip (COCO 11, 12; z kept), and a new mid-hip position: uniform in the
    config box with p = 0.7 (always for the first person), otherwise a random
@@ -51,6 +52,7 @@ import numpy as np
 from vtp_jax import skeletons
 from vtp_jax.data import heatmaps as hm
 from vtp_jax.data import rigs
+from vtp_jax.data.body_shape import BodyShape
 from vtp_jax.data.detector_noise import DetectorNoise
 from vtp_jax.data.pose_bank import PoseBank
 from vtp_jax.geometry.cameras import Camera
@@ -96,6 +98,8 @@ class SceneConfig:
       max_tries: centres tried per person before the scene is truncated.
       amplitude_variant: "shelf", "campus" or None (no amplitude augmentation).
       person_dropout: probability of leaving a person out of one view's heatmaps.
+      body_shape: optional per-person reshaping of the bank poses before placement
+        (``vtp_jax.data.body_shape``; None = the reference's unchanged poses).
     """
 
     name: str
@@ -113,6 +117,7 @@ class SceneConfig:
     max_tries: int = 100
     amplitude_variant: str | None = "shelf"
     person_dropout: float = 0.0
+    body_shape: BodyShape | None = None
 
     def __post_init__(self):
         lo, hi = self.num_people
@@ -288,6 +293,8 @@ def sample_scene(rng: np.random.Generator, bank: PoseBank, cameras: Camera,
     chosen = rng.integers(0, len(bank), count)  # with replacement, like np.random.choice
     joints = bank.poses_mm[chosen].astype(np.float64)  # [n, J, 3]
     vis = bank.vis[chosen].copy()  # [n, J]
+    if config.body_shape is not None:
+        joints = config.body_shape.apply(rng, joints)
     space_lo, space_hi = _space_bounds(capture_grid)
     boxes, centres = [], []
     placed = 0

@@ -22,7 +22,7 @@ class CPNOutput(NamedTuple):
     """CPN outputs for one frame (K = max proposals)."""
 
     root_volume: jax.Array  # [X, Y, Z] raw V2V output on the capture grid
-    centers_mm: jax.Array  # [K, 3] proposal grid nodes (mm)
+    centers_mm: jax.Array  # [K, 3] proposal grid nodes, or refined peaks (mm)
     scores: jax.Array  # [K] NMS scores, descending
     valid: jax.Array  # [K] bool, scores > threshold
     index: jax.Array  # [K, 3] int32 voxel indices
@@ -42,6 +42,8 @@ class CuboidProposalNet(nn.Module):
       align_corners: heatmap sampling convention (True: VoxelPose; False: released VTP).
       stop_gradient: detach the projected volume (released VTP).
       bn_axis_name: forwarded to BatchNorm (pool statistics over a vmapped frame axis).
+      refine: proposal centres: "none" (grid nodes, the reference) or "gaussian"
+        (sub-voxel peaks, ``vtp_jax.ops.nms3d.refine_peaks``).
     """
 
     grid: VoxelGrid
@@ -53,6 +55,7 @@ class CuboidProposalNet(nn.Module):
     align_corners: bool = True
     stop_gradient: bool = False
     bn_axis_name: str | None = None
+    refine: str = "none"
 
     @nn.compact
     def __call__(self, heatmaps: jax.Array, cameras: Camera, *, train: bool,
@@ -66,5 +69,5 @@ class CuboidProposalNet(nn.Module):
                       bn_axis_name=self.bn_axis_name)(x, train=train)
         root_volume = root[0, ..., 0]  # [X, Y, Z]
         centers, scores, valid, index = nms_topk(root_volume, self.grid, k=self.max_proposals,
-                                                 threshold=self.threshold)
+                                                 threshold=self.threshold, refine=self.refine)
         return CPNOutput(root_volume, centers, scores, valid, index)

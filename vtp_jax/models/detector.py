@@ -46,6 +46,8 @@ class VTPNet(nn.Module):
       threshold: test-time proposal threshold.
       cpn_widths: V2V widths of the CPN.
       cpn_front_kernel: front conv kernel of the CPN's V2V (7 in the reference).
+      cpn_refine: proposal centres, "none" (grid nodes, the reference) or "gaussian"
+        (sub-voxel peaks; ``vtp_jax.ops.nms3d.refine_peaks``).
       use_gt_roots: use ``gt_roots_mm``/``gt_valid`` as the proposals (K = P).
       match_dist_mm: training-time matching distance (500 mm).
       beta: soft-argmax inverse temperature (100).
@@ -62,6 +64,7 @@ class VTPNet(nn.Module):
     threshold: float = 0.1
     cpn_widths: tuple[int, int, int, int] = (16, 32, 64, 128)
     cpn_front_kernel: int = 7
+    cpn_refine: str = "none"
     use_gt_roots: bool = False
     match_dist_mm: float = 500.0
     beta: float = 100.0
@@ -115,7 +118,7 @@ class VTPNet(nn.Module):
             cpn = CuboidProposalNet(
                 grid=self.capture_grid, input_wh=self.input_wh, max_proposals=self.max_proposals,
                 threshold=self.threshold, widths=self.cpn_widths,
-                front_kernel=self.cpn_front_kernel,
+                front_kernel=self.cpn_front_kernel, refine=self.cpn_refine,
                 align_corners=self.align_corners, stop_gradient=self.stop_gradient,
                 bn_axis_name=self.bn_axis_name, name="cpn")(
                     heatmaps, cameras, train=train, view_valid=view_valid)

@@ -27,6 +27,7 @@ import numpy as np
 
 from vtp_jax import losses
 from vtp_jax.data import pipeline, rigs, synthetic
+from vtp_jax.data.body_shape import BodyShape, BodyShapeError
 from vtp_jax.data.detector_noise import DetectorNoise
 from vtp_jax.data.pose_bank import PoseBank
 from vtp_jax.geometry.cameras import Camera, project_points, stack_cameras
@@ -99,7 +100,9 @@ def build_model(config, *, batch_axis: bool = True):
                   capture_grid=capture, cube_grid=cube, input_wh=tuple(config.data.input_wh),
                   max_proposals=int(m.max_proposals), threshold=float(m.threshold),
                   cpn_widths=tuple(m.cpn_widths),
-                  cpn_front_kernel=int(m.cpn_front_kernel), use_gt_roots=bool(m.use_gt_roots),
+                  cpn_front_kernel=int(m.cpn_front_kernel),
+                  cpn_refine=str(m.get("cpn_refine", "none")),  # absent in older configs
+                  use_gt_roots=bool(m.use_gt_roots),
                   align_corners=bool(m.align_corners), stop_gradient=bool(m.stop_gradient),
                   bn_axis_name="batch" if batch_axis else None)
     if m.name == "vtp":
@@ -161,7 +164,8 @@ def warm_start_init(config, init_fn, workdir):
 def build_scene(config, cameras, capture):
     """The scene preset; ``config.data.num_people`` (lo, hi), when set, overrides its
     people-per-scene range (CPU configs use fewer people: every padded slot costs a
-    head evaluation)."""
+    head evaluation); ``config.data.body_shape.enabled`` adds the body-shape
+    augmentation."""
     scene = config.data.scene
     if scene == "shelf":
         preset = synthetic.SHELF_SCENE
@@ -175,6 +179,16 @@ def build_scene(config, cameras, capture):
                           f"{scene!r}")
     if config.data.get("num_people"):
         preset = dataclasses.replace(preset, num_people=tuple(config.data.num_people))
+    shape = config.data.get("body_shape")  # absent in configs saved before the field
+    if shape is not None and shape.enabled:
+        try:
+            body = BodyShape(height_scale=tuple(shape.height_scale),
+                             torso_scale=tuple(shape.torso_scale),
+                             neck_scale=tuple(shape.neck_scale),
+                             leg_scale=tuple(shape.leg_scale))
+        except BodyShapeError as error:
+            raise ConfigError(f"config.data.body_shape: {error}") from error
+        preset = dataclasses.replace(preset, body_shape=body)
     return preset
 
 
@@ -230,6 +244,11 @@ def validate_config(config, cameras: Camera | None = None) -> None:
                               f"(config.model.head_options.bucket_size)")
     elif m.name != "voxelpose":
         raise ConfigError(f"config.model.name={m.name!r}: expected 'vtp' or 'voxelpose'")
+    from vtp_jax.ops.nms3d import REFINE_MODES
+
+    if m.get("cpn_refine", "none") not in REFINE_MODES:
+        raise ConfigError(f"config.model.cpn_refine={m.cpn_refine!r}: expected one of "
+                          f"{REFINE_MODES}")
     if any(v <= 0 for v in s.size_mm) or any(v <= 0 for v in c.size_mm):
         raise ConfigError("config.space.size_mm and config.cube.size_mm must be positive (mm)")
     if max(s.size_mm) < 100.0:
