@@ -14,7 +14,8 @@ predate it, and this keeps them reproducible.
 Scale: a 12^3 cube over 2000 mm (182 mm voxels; the shipped models use 16^3) and 600
 steps, so that 12 runs fit in about an hour and a half on 2 cores (the frozen CPN is
 not even run in training: proposals are GT roots snapped to its grid). 400-step runs at
-16^3 had not learnt enough to rank anything (PCP < 20). The base head is ``cpu-small`` at
+16^3 had not learnt enough to rank anything (PCP < 20); ``cube=16,steps=1500`` runs the
+main comparison at the shipped models' scale (``scripts/ablations.py --cube 16``). The base head is ``cpu-small`` at
 12^3 (conv + transformer branches, embedding 64, 2 heads, depth 2, bucket 48 = 36
 buckets over 1728 tokens, Sinkhorn attention, last decoder BN scale initialised at 0.01;
 ``released_init`` restores the released 1.0); each variant changes one thing of it;
@@ -49,7 +50,7 @@ VARIANTS = {
 
 
 def get_config(arg=None):
-    a = common.parse_arg(arg, variant="both", seed=0, steps=600,
+    a = common.parse_arg(arg, variant="both", seed=0, steps=600, cube=12,
                          cpn_from="pretrained/campus", pose_bank="runs/banks/mocap.npz")
     if a.variant not in VARIANTS:
         raise ValueError(f"configs/campus_ablation.py: variant={a.variant!r} unknown; expected "
@@ -63,9 +64,11 @@ def get_config(arg=None):
     # a head evaluation).
     c.data.num_people = (1, 3)
     c.data.max_people = 3
-    c.cube.shape = (12, 12, 12)  # voxels over the 2000 mm cube
+    c.cube.shape = (a.cube,) * 3  # voxels over the 2000 mm cube
     if not prn:
-        c.model.head_options = common.ml_collections.ConfigDict({**BASE, **VARIANTS[a.variant]})
+        # Bucket 48 divides 12^3 = 1728 tokens; other cubes keep the preset's (64 at 16^3).
+        base = BASE if a.cube == 12 else {k: v for k, v in BASE.items() if k != "bucket_size"}
+        c.model.head_options = common.ml_collections.ConfigDict({**base, **VARIANTS[a.variant]})
     c.train.steps = a.steps
     c.train.warmup_steps = max(a.steps // 20, 1)
     c.train.eval_every = 0  # the script evaluates once, at the end

@@ -57,8 +57,8 @@ def plan(variants, seeds):
     return runs
 
 
-def _train_command(variant, seed, steps, workdir):
-    arg = f"variant={variant},seed={seed},steps={steps}"
+def _train_command(variant, seed, steps, workdir, cube=12):
+    arg = f"variant={variant},seed={seed},steps={steps},cube={cube}"
     return [sys.executable, str(REPO / "train.py"),
             f"--config={REPO / 'configs' / 'campus_ablation.py'}:{arg}",
             f"--workdir={workdir}"]
@@ -91,7 +91,7 @@ def _evaluate(workdir: pathlib.Path, data_dir: pathlib.Path) -> dict:
     rates = [x["steps_per_sec"] for x in lines if "steps_per_sec" in x]
     head_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(variables["params"]["head"]))
     return dict(result, checkpoint=str(workdir), checkpoint_step=step, head_params=head_params,
-                cpn_from=config.train.init_from,
+                cube=int(config.cube.shape[0]), cpn_from=config.train.init_from,
                 cpn_from_step=_restored_step(config.train.init_from),
                 train_steps_per_sec=float(np.median(rates)) if rates else None)
 
@@ -101,6 +101,9 @@ def main():
     parser.add_argument("--variants", default=",".join(DEFAULT_VARIANTS))
     parser.add_argument("--seeds", default="0,1")
     parser.add_argument("--steps", type=int, default=600)
+    parser.add_argument("--cube", type=int, default=12,
+                        help="voxels per cube axis (12; 16 = the shipped models' scale: "
+                             "give it its own --workroot and --out)")
     parser.add_argument("--cpus", default="", help="one training per listed core, e.g. 0,1")
     parser.add_argument("--workroot", default=str(REPO / "runs" / "ablations"))
     parser.add_argument("--out", default=str(REPO / "results" / "ablations.json"))
@@ -132,7 +135,7 @@ def main():
             name = f"{variant}_s{seed}"
             workdir = root / name
             workdir.mkdir(exist_ok=True)
-            command = _train_command(variant, seed, args.steps, workdir)
+            command = _train_command(variant, seed, args.steps, workdir, args.cube)
             if cpu is not None:
                 command = ["taskset", "-c", cpu] + command
             log = open(workdir / "train.log", "a")

@@ -123,7 +123,7 @@ def _panoptic_table(rows: list[dict]) -> list[str]:
             ""]
 
 
-def _ablation_table(path: pathlib.Path) -> list[str]:
+def _ablation_table(path: pathlib.Path, title: str = "Ablations") -> list[str]:
     """The ablation section from ``scripts/ablations.py``'s JSON (one row per variant;
     mean over seeds, the per-seed values in brackets where there are several)."""
     from configs import campus_ablation
@@ -136,6 +136,7 @@ def _ablation_table(path: pathlib.Path) -> list[str]:
         return []
     first = next(iter(runs.values()))
     steps = sorted({r["checkpoint_step"] for r in runs.values()})
+    cubes = sorted({r.get("cube", 12) for r in runs.values()})  # entries before the field: 12
 
     def cell(values, fmt):
         mean = sum(values) / len(values)
@@ -144,10 +145,11 @@ def _ablation_table(path: pathlib.Path) -> list[str]:
         return f"{format(mean, fmt)} ({', '.join(format(v, fmt) for v in values)})"
 
     lines = [
-        "## Ablations (CPU scale, Campus, projected GT + noise)",
+        f"## {title} (CPU scale, Campus, projected GT + noise)",
         "",
         f"`scripts/ablations.py` with `configs/campus_ablation.py`: every variant trains only "
-        f"its pose head for {'/'.join(map(str, steps))} steps (batch 1, 1-3 people per "
+        f"its pose head, on a {'/'.join(f'{c}^3' for c in cubes)} cube over 2000 mm, for "
+        f"{'/'.join(map(str, steps))} steps (batch 1, 1-3 people per "
         f"synthetic Campus scene, detector-like noise on) on one shared CPN taken from "
         f"`{first['cpn_from']}` (step {first['cpn_from_step']}) and frozen, then is "
         "evaluated once (last checkpoint) on the 222 Campus test frames with projected GT + "
@@ -232,6 +234,9 @@ def main() -> None:
                                                        / "data")))
     p.add_argument("--ablations", type=pathlib.Path, default=REPO / "results" / "ablations.json",
                    help="scripts/ablations.py output (skipped when missing)")
+    p.add_argument("--ablations-16", type=pathlib.Path,
+                   default=REPO / "results" / "ablations_16.json",
+                   help="scripts/ablations.py --cube 16 output (skipped when missing)")
     p.add_argument("--out", type=pathlib.Path, default=REPO / "RESULTS.md")
     args = p.parse_args()
     checkpoints = {k: v for k, v in (("campus", args.campus), ("shelf", args.shelf),
@@ -274,6 +279,8 @@ def main() -> None:
         "",
         *_panoptic_table(rows),
         *(_ablation_table(args.ablations) if args.ablations.exists() else []),
+        *(_ablation_table(args.ablations_16, "The main comparison at the shipped scale")
+          if args.ablations_16.exists() else []),
         "## Configs",
         "",
     ]
@@ -288,7 +295,8 @@ def main() -> None:
                     + f", {t['steps']} steps planned at batch "
                     f"{t['batch_size']}, lr {t['learning_rate']} ({t['schedule']}), head "
                     f"proposals `{t['head_proposals']}`, pose source `{d['pose_source']}`, "
-                    f"detector noise {'on' if d['noise']['enabled'] else 'off'}"
+                    f"detector noise {'on' if d['noise']['enabled'] else 'off'}, body-shape "
+                    f"augmentation {'on' if d.get('body_shape', {}).get('enabled') else 'off'}"
                     + (f", initialised from `{t['init_from']}`" if t.get("init_from") else "")
                     + ".")
     args.out.write_text("\n".join(text) + "\n")

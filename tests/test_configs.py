@@ -16,6 +16,7 @@ VARIANTS = [(shelf, ""), (shelf, "paper"), (shelf, "cpu"), (shelf, "voxelpose"),
             (campus, "cpu,init_from=pretrained/campus,freeze_cpn,steps=300"),
             (shelf, "cpu,body_shape=0")]
 VARIANTS += [(campus_ablation, f"variant={v}") for v in campus_ablation.VARIANTS]
+VARIANTS += [(campus_ablation, f"variant={v},cube=16,steps=1500") for v in ("both", "prn")]
 
 
 @pytest.mark.parametrize("module,arg", VARIANTS)

@@ -1,0 +1,44 @@
+"""The result scripts' bookkeeping: ablation commands and the generated ablation table."""
+
+import importlib.util
+import json
+import pathlib
+
+from configs import campus_ablation
+
+SCRIPTS = pathlib.Path(__file__).resolve().parents[1] / "scripts"
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(f"{name}_script", SCRIPTS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_ablation_command_carries_the_cube_to_the_config():
+    command = _load("ablations")._train_command("prn", 1, 1500, "runs/x", 16)
+    arg = next(c for c in command if c.startswith("--config=")).split(":", 1)[1]
+    config = campus_ablation.get_config(arg)
+    assert tuple(config.cube.shape) == (16, 16, 16) and config.train.steps == 1500
+    assert config.seed == 1 and config.model.name == "voxelpose"
+
+
+def test_ablation_table_states_cube_steps_and_seeds(tmp_path):
+    def run(variant, seed, pcp, **extra):
+        return dict(variant=variant, seed=seed, pcp_average=pcp, mpjpe_mm=100.0 + seed,
+                    recall_500=99.0, checkpoint_step=1500, head_params=1234,
+                    description=f"{variant} head", train_steps_per_sec=1.0,
+                    cpn_from="pretrained/campus", cpn_from_step=2000,
+                    checkpoint=str(tmp_path / "none"), **extra)
+
+    path = tmp_path / "ablations_16.json"
+    path.write_text(json.dumps({"both_s0": run("both", 0, 80.0, cube=16),
+                                "both_s1": run("both", 1, 82.0, cube=16),
+                                "prn_s0": run("prn", 0, 70.0, cube=16)}))
+    lines = _load("make_results")._ablation_table(path, "The main comparison")
+    text = "\n".join(lines)
+    assert lines[0].startswith("## The main comparison (CPU scale")
+    assert "16^3 cube" in text and "1500 steps" in text and "(step 2000)" in text
+    assert "| both | both head | 1,234 | 2 | 81.00 (80.00, 82.00) |" in text
+    assert "| prn | prn head | 1,234 | 1 | 70.00 |" in text
