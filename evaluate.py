@@ -33,6 +33,8 @@ flags.DEFINE_string("pred_2d", None, "2D detection file replacing the folder's p
 flags.DEFINE_string("calibration", None, "Calibration file replacing the folder's.")
 flags.DEFINE_bool("use_gt_roots", False, "Use ground-truth roots as proposals (shelf/campus).")
 flags.DEFINE_bool("noise", False, "campus_projected: add the config's detector-like noise.")
+flags.DEFINE_enum("cpn_refine", None, ["none", "gaussian"], "Proposal centres: CPN grid "
+                  "nodes (the reference) or sub-voxel peaks (default: config.model.cpn_refine).")
 flags.DEFINE_string("out", None, "Write the results JSON here.")
 flags.DEFINE_string("viz", None, "shelf/campus/campus_projected: write the scene (GT dashed), "
                     "overlay and CPN-volume figures of the first 3 frames to this folder.")
@@ -59,6 +61,8 @@ def main(argv):
         variables, step = experiment.restore_variables(config, ckpt)
     except checkpointing.CheckpointError as e:
         sys.exit(f"evaluate.py: {e}")
+    if FLAGS.cpn_refine is not None:
+        config.model.cpn_refine = FLAGS.cpn_refine
     dataset = FLAGS.dataset or config.eval.dataset
     noise = experiment.build_noise(config, force=True) if FLAGS.noise else None
     kwargs = dict(data_dir=FLAGS.data_dir or config.eval.data_dir, pred_2d=FLAGS.pred_2d,

@@ -105,13 +105,14 @@ def test_evaluate_cli_writes_json(trained, data_file, tmp_path):
     out = tmp_path / "shelf.json"
     proc = subprocess.run(
         [sys.executable, "evaluate.py", "--checkpoint", str(config_dir), "--dataset", "shelf",
-         "--data_dir", str(folder), "--out", str(out)],
+         "--data_dir", str(folder), "--out", str(out), "--cpn_refine", "gaussian"],
         cwd=REPO, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "pcp_average" in proc.stdout
     result = json.loads(out.read_text())
     assert result["checkpoint_step"] == 3 and result["deterministic"] is True
     assert result["config"]["model"]["head_preset"] == "cpu-tiny"
+    assert result["config"]["model"]["cpn_refine"] == "gaussian"
 
 
 def test_evaluate_cli_missing_checkpoint_is_clear(tmp_path):

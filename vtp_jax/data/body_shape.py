@@ -6,7 +6,9 @@ definitions and its actors' sizes. In ours (``runs/banks/mocap.npz``) the median
 shoulder height is 1.23 m (Bandai-Namco) to 1.47 m (CMU iClone) and the mid-hip to
 shoulder-midpoint height 0.38-0.50 m, while people annotated by hand or by a COCO
 detector (shoulder at the humerus head, hip at the visible hip) are taller in the
-torso: the Campus annotations put the shoulders 0.58-0.74 m above the mid-hip. A head
+torso: the six Panoptic training poses of the reference in the VoxelPose fixtures
+(``panoptic_training_pose.pkl``) have 0.48-0.61 m from mid-hip to shoulders and the
+nose 140-198 mm above the shoulders, the Campus annotations 0.58-0.74 m. A head
 trained on the bank alone learns the bank's proportions as a prior and places the
 faces of such people too low (found on Campus: face keypoints 0.2-0.3 m low, head PCP
 22-57 % for two of the three actors, every other part >= 84 %). Drawing each training
