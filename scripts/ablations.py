@@ -32,8 +32,8 @@ MAIN = ("both", "prn", "released_init")
 DEFAULT_VARIANTS = ("both", "prn", "released_init", "cnn_only", "transformer_only", "emb32", "emb128",
                     "heads4", "bucket24", "bucket96", "local", "dense", "bf16")
 DESCRIPTIONS = {
-    "both": "conv + transformer branches (cpu-small at 12^3: E 64, 2 heads, bucket 48, "
-            "Sinkhorn; last BN scale init 0.01)",
+    "both": "conv + transformer branches (cpu-small at {cube}^3: E 64, 2 heads, bucket "
+            "{bucket}, Sinkhorn; last BN scale init 0.01)",
     "released_init": "both, with the released init of the last decoder BN (scale 1)",
     "cnn_only": "conv branch only",
     "transformer_only": "transformer branch only",
@@ -43,10 +43,16 @@ DESCRIPTIONS = {
     "bucket24": "bucket 24 (72 buckets)",
     "bucket96": "bucket 96 (18 buckets)",
     "local": "local (unsorted) bucket attention",
-    "dense": "dense attention over all 1728 tokens",
+    "dense": "dense attention over all {tokens} tokens",
     "bf16": "both, Dense products in bfloat16 (float32 sums)",
     "prn": "VoxelPose PRN (V2V) head instead of VTP",
 }
+
+
+def describe(variant: str, cube: int = 12) -> str:
+    """``DESCRIPTIONS[variant]`` filled in for a cube of ``cube``^3 voxels."""
+    bucket = 48 if cube == 12 else 64  # configs/campus_ablation.py: the preset's 64 otherwise
+    return DESCRIPTIONS[variant].format(cube=cube, bucket=bucket, tokens=cube ** 3)
 
 
 def plan(variants, seeds):
@@ -154,7 +160,7 @@ def main():
                       f"{root / name / 'train.log'}", flush=True)
                 continue
             result = _evaluate(root / name, pathlib.Path(args.data_dir))
-            result.update(variant=variant, seed=seed, description=DESCRIPTIONS[variant],
+            result.update(variant=variant, seed=seed, description=describe(variant, args.cube),
                           train_wall_s=round(time.perf_counter() - t0, 1))
             results[name] = result
             out.parent.mkdir(parents=True, exist_ok=True)

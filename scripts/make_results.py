@@ -196,6 +196,21 @@ def _ablation_table(path: pathlib.Path, title: str = "Ablations") -> list[str]:
                   "and learns slowly; initialising that scale at 0.01 "
                   "(`output_scale_init`) removes the gap. The CPU configs and the shipped "
                   "models use 0.01."]
+    if {"both", "prn"} <= set(by_variant) and "released_init" not in by_variant:
+        def params(variant):
+            return f"{by_variant[variant][0]['head_params']:,}"
+
+        def rate(variant):
+            rs = [r["train_steps_per_sec"] or float("nan") for r in by_variant[variant]]
+            return sum(rs) / len(rs)
+
+        lines += ["", f"VTP head against the PRN baseline at this budget: PCP {mean_pcp('both'):.1f} "
+                  f"vs {mean_pcp('prn'):.1f}, with {params('both')} against {params('prn')} "
+                  f"head parameters and {rate('both'):.2f} against {rate('prn'):.2f} train "
+                  "steps/s on this CPU."]
+        if "emb128" in by_variant:
+            lines[-1] += (f" The same VTP head with embedding 128 ({params('emb128')} "
+                          f"parameters) reaches {mean_pcp('emb128'):.1f}.")
     if "bf16" in by_variant:
         lines += ["", f"Mixed precision (`bf16`: the transformer's Dense products in bfloat16 "
                   f"with float32 sums): PCP {mean_pcp('bf16'):.1f} against "
@@ -274,6 +289,13 @@ def main() -> None:
         "  detection, see `pretrained/shelf/MODEL.md`), so their PCP says nothing of accuracy.",
         "- MPJPE: actors 1-3, all 14 joints incl. the heuristic head joints, no 500 mm cut",
         "  (`vtp_jax/metrics/pcp.py`); PCP: average of actors 1-3 from unrounded values.",
+        *([f"- **Not blind**: {', '.join(shaped)} trained with the body-shape augmentation",
+           "  (`vtp_jax/data/body_shape.py`), which was designed after an error analysis on",
+           "  these Campus test frames (faces placed 0.15-0.3 m low; see",
+           "  `pretrained/campus/MODEL.md`): Campus numbers of such models are not blind",
+           "  measurements, though no checkpoint or setting was chosen on them."]
+          if (shaped := [n for n, c in configs.items()
+                         if c["data"].get("body_shape", {}).get("enabled")]) else []),
         "",
         "![curves](results/curves.png)",
         "",

@@ -42,3 +42,11 @@ def test_ablation_table_states_cube_steps_and_seeds(tmp_path):
     assert "16^3 cube" in text and "1500 steps" in text and "(step 2000)" in text
     assert "| both | both head | 1,234 | 2 | 81.00 (80.00, 82.00) |" in text
     assert "| prn | prn head | 1,234 | 1 | 70.00 |" in text
+    assert "against the PRN baseline at this budget: PCP 81.0 vs 70.0" in text
+
+
+def test_ablation_descriptions_follow_the_cube():
+    script = _load("ablations")
+    assert "at 12^3" in script.describe("both") and "bucket 48" in script.describe("both")
+    assert "at 16^3" in script.describe("both", 16) and "bucket 64" in script.describe("both", 16)
+    assert "4096 tokens" in script.describe("dense", 16)
