@@ -51,7 +51,12 @@ DESCRIPTIONS = {
 
 def describe(variant: str, cube: int = 12) -> str:
     """``DESCRIPTIONS[variant]`` filled in for a cube of ``cube``^3 voxels."""
-    bucket = 48 if cube == 12 else 64  # configs/campus_ablation.py: the preset's 64 otherwise
+    from vtp_jax.models.vtp_head import VTP_HEAD_PRESETS
+
+    # The bucket the config really uses (campus_ablation picks it per cube).
+    config = campus_ablation.get_config(f"variant=both,cube={cube}")
+    bucket = config.model.head_options.get(
+        "bucket_size", VTP_HEAD_PRESETS[config.model.head_preset]["bucket_size"])
     return DESCRIPTIONS[variant].format(cube=cube, bucket=bucket, tokens=cube ** 3)
 
 
