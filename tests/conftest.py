@@ -13,6 +13,16 @@ jax.config.update("jax_enable_x64", False)
 _CACHE_DIR = pathlib.Path(__file__).resolve().parent.parent / ".jax_cache"
 jax.config.update("jax_compilation_cache_dir", str(_CACHE_DIR))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+# XLA without LLVM's optimisations: the suite is mostly the compilation of small programs
+# (a third less wall time on two cores, and the same tolerances pass). The models run
+# as users run them with VTP_TEST_XLA_OPTIMIZE=1; the CLIs below inherit the choice.
+if os.environ.get("VTP_TEST_XLA_OPTIMIZE", "0") in ("", "0"):
+    jax.config.update("jax_disable_most_optimizations", True)
+    os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
+# The same cache for the CLIs the tests run as subprocesses (train.py, evaluate.py,
+# vtp-predict): they compile the programs the in-process tests already compiled.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_CACHE_DIR))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parent.parent
 

@@ -126,7 +126,9 @@ def test_project_points_vmap_over_cameras_equals_loop():
     assert uv_v.shape == (3, 40, 2)
     for i, cam in enumerate(cams):
         uv, front = jax.jit(project_points)(cam, pts)
-        np.testing.assert_allclose(np.asarray(uv_v[i]), np.asarray(uv), rtol=1e-6, atol=1e-3)
+        # Points far outside camera i project to ~1e24 px through the distortion
+        # polynomial, where float32 round-off alone is ~1e-6 relative.
+        np.testing.assert_allclose(np.asarray(uv_v[i]), np.asarray(uv), rtol=2e-5, atol=1e-3)
         np.testing.assert_array_equal(np.asarray(front_v[i]), np.asarray(front))
 
 

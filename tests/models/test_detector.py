@@ -96,7 +96,8 @@ def test_cpn_refined_centres_are_the_refined_peaks_of_its_root_volume(getkey):
     plain = CuboidProposalNet(grid=CAPTURE, input_wh=INPUT_WH, max_proposals=5,
                               widths=TINY_V2V)
     refined = plain.clone(refine="gaussian")
-    variables = plain.init(getkey(), heatmaps, CAMERAS, train=False)  # same parameters
+    variables = jax.jit(lambda k: plain.init(k, heatmaps, CAMERAS, train=False))(
+        getkey())  # the same parameters for both
     a = jax.jit(lambda v: plain.apply(v, heatmaps, CAMERAS, train=False))(variables)
     b = jax.jit(lambda v: refined.apply(v, heatmaps, CAMERAS, train=False))(variables)
     np.testing.assert_array_equal(a.index, b.index)
@@ -106,8 +107,9 @@ def test_cpn_refined_centres_are_the_refined_peaks_of_its_root_volume(getkey):
     pitch = np.asarray(CAPTURE.pitch_mm)
     assert np.all(np.abs(np.asarray(b.centers_mm - a.centers_mm)) <= pitch / 2 + 1e-3)
     net = _net(cpn_refine="gaussian")
-    out = net.apply(net.init(getkey(), heatmaps, CAMERAS, train=False), heatmaps, CAMERAS,
-                    train=False)
+    # jit: op-by-op execution of the whole net costs ~30 s of per-op compiles.
+    out = jax.jit(lambda k: net.apply(net.init(k, heatmaps, CAMERAS, train=False), heatmaps,
+                                      CAMERAS, train=False))(getkey())
     assert out["centers_mm"].shape == (4, 3)
 
 

@@ -1,4 +1,5 @@
-"""The z-unfold 3D convolution equals lax.conv_general_dilated (values, grads, jit, vmap)."""
+"""The unfolded 3D convolution and its custom backward equal lax.conv_general_dilated
+(values, grads of both paths, jit, vmap)."""
 
 import jax
 import jax.numpy as jnp
@@ -7,8 +8,9 @@ import pytest
 from jax import lax
 from jax.test_util import check_grads
 
+from vtp_jax.ops import conv3d as conv3d_ops
 from vtp_jax.ops.conv3d import (MATMUL_MIN_CHANNELS, conv3d_matmuls, conv_general_dilated,
-                                conv_general_dilated_in)
+                                conv_general_dilated_autodiff, conv_general_dilated_in)
 
 
 DN = ("NDHWC", "DHWIO", "NDHWC")
@@ -52,9 +54,19 @@ def test_grads_jit_vmap(getkey):
     def f(x, w):
         return conv_general_dilated(x, w, (1, 1, 1), "SAME", dimension_numbers=DN)
 
+    def f_autodiff(x, w):
+        return conv_general_dilated_autodiff(x, w, (1, 1, 1), "SAME", dimension_numbers=DN)
+
     with jax.enable_x64(True):
-        check_grads(f, (x.astype(jnp.float64), w.astype(jnp.float64)), order=2,
-                    modes=("fwd", "rev"))
+        args = (x.astype(jnp.float64), w.astype(jnp.float64))
+        # The custom VJP is reverse-mode only (at any order); autodiff's path has both.
+        check_grads(f, args, order=2, modes=("rev",))
+        check_grads(f_autodiff, args, order=2, modes=("fwd", "rev"))
+        # Output-side products (C >= 4 O), custom and autodiff backward.
+        x8 = jax.random.normal(getkey(), (1, 4, 3, 5, 8), jnp.float64)
+        w8 = jax.random.normal(getkey(), (3, 3, 3, 8, 2), jnp.float64)
+        check_grads(f, (x8, w8), order=2, modes=("rev",))
+        check_grads(f_autodiff, (x8, w8), order=2, modes=("fwd", "rev"))
     np.testing.assert_allclose(np.asarray(jax.jit(f)(x, w)), np.asarray(f(x, w)), rtol=1e-6,
                                atol=1e-6)
     batched = jax.vmap(f, in_axes=(0, None))(jnp.stack([x, 2 * x]), w)
@@ -63,6 +75,40 @@ def test_grads_jit_vmap(getkey):
     g_ours = jax.grad(lambda w: jnp.sum(f(x, w) ** 2))(w)
     g_ref = jax.grad(lambda w: jnp.sum(_reference(x, w, "SAME") ** 2))(w)
     np.testing.assert_allclose(np.asarray(g_ours), np.asarray(g_ref), rtol=1e-4, atol=1e-3)
+
+
+# (kernel, C, O): products for the kernel gradient (O >= 32; >= 125 taps, z-unfold
+# forward) and autodiff's (thin output, short taps), with asymmetric padding.
+# Output-side products for C >= 4 O ((3, 3, 3), 12, 3).
+@pytest.mark.parametrize("kernel,c,o", [((3, 3, 3), 3, 32), ((5, 5, 5), 2, 3),
+                                        ((7, 7, 7), 2, 3), ((3, 1, 5), 4, 5),
+                                        ((3, 3, 3), 12, 3)])
+@pytest.mark.parametrize("padding", ["SAME", "VALID", ((1, 2), (0, 1), (2, 0))])
+def test_custom_backward_matches_lax_grads(getkey, kernel, c, o, padding):
+    x = jax.random.normal(getkey(), (2, 9, 8, 7, c))
+    w = jax.random.normal(getkey(), kernel + (c, o))
+    cot = jax.random.normal(getkey(), _reference(x, w, padding).shape)
+
+    def vjp(conv):
+        out, pullback = jax.vjp(lambda a, b: conv(a, b), x, w)
+        return (out, *pullback(cot))
+
+    ours = jax.jit(lambda: vjp(lambda a, b: conv_general_dilated(
+        a, b, (1, 1, 1), padding, dimension_numbers=DN, precision=lax.Precision.HIGHEST)))()
+    want = vjp(lambda a, b: _reference(a, b, padding))
+    expect_products = o >= conv3d_ops.KERNEL_GRAD_MIN_OUT or \
+        np.prod(kernel) >= conv3d_ops.KERNEL_GRAD_MIN_TAPS
+    assert conv3d_ops._use_kernel_grad_products(w.shape) == expect_products
+    assert conv3d_ops._use_output_products(w.shape) == (c >= 4 * o)
+    for got, ref, name in zip(ours, want, ("output", "d_lhs", "d_rhs")):
+        scale = float(jnp.max(jnp.abs(ref)))
+        np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-4,
+                                   atol=1e-5 * scale, err_msg=name)
+    # The kernel-gradient products alone, against lax's transpose.
+    pads = conv3d_ops._pads(x, w, padding)
+    np.testing.assert_allclose(
+        np.asarray(conv3d_ops._kernel_grad_products(x, cot, w.shape, pads)),
+        np.asarray(want[2]), rtol=1e-4, atol=1e-5 * float(jnp.max(jnp.abs(want[2]))))
 
 
 def test_conv_transpose_2x_matches_flax(getkey):
@@ -112,7 +158,7 @@ def test_matmul_conv_grads_vmap_and_switch(getkey):
         assert float(jnp.abs(a - b).max()) <= 0.03 * float(jnp.abs(b).max())
     batched = jax.vmap(lambda x: conv3d_matmuls(x[None], w)[0])(x)
     np.testing.assert_allclose(batched, conv3d_matmuls(x, w), atol=1e-5)
-    # float32 keeps the z-unfold conv; bfloat16 takes the products only for wide convs
+    # float32 keeps the unfolded conv; bfloat16 takes the products only for wide convs
     assert conv_general_dilated_in("float32") is conv_general_dilated
     conv = conv_general_dilated_in("bfloat16")
     narrow = conv(x, w, (1, 1, 1), "SAME", dimension_numbers=DN)

@@ -264,8 +264,11 @@ def _new_centre(rng, centres, config):
 
 
 def _rotate_xy(xy, angle_rad):
+    # Written out rather than ``xy @ R``: a BLAS product may round differently in a worker
+    # process than in the parent, and batches must not depend on where they were made.
     c, s = np.cos(angle_rad), np.sin(angle_rad)
-    return xy @ np.array([[c, s], [-s, c]])  # row vectors: [x, y] -> [cx - sy, sx + cy]
+    x, y = xy[..., 0], xy[..., 1]
+    return np.stack([c * x - s * y, s * x + c * y], axis=-1)  # [x, y] -> [cx - sy, sx + cy]
 
 
 def sample_scene(rng: np.random.Generator, bank: PoseBank, cameras: Camera,

@@ -136,8 +136,8 @@ def conv3d(features: int, kernel_size: int, in_features: int, *, init: str,
     else:
         raise ValueError(f"conv3d (vtp_jax/models/layers.py): init must be 'v2v' or 'torch', "
                          f"got {init!r}")
-    # The z-unfold conv is the same convolution, several times faster on CPU
-    # (vtp_jax/ops/conv3d.py).
+    # The unfolded conv (with its own backward) is the same convolution, several times
+    # faster on CPU (vtp_jax/ops/conv3d.py).
     return nn.Conv(features, (kernel_size,) * 3, padding="SAME", kernel_init=kernel_init,
                    bias_init=bias_init, name=name,
                    conv_general_dilated=conv3d_ops.conv_general_dilated_in(matmul_dtype))

@@ -1,19 +1,45 @@
-"""3D convolution as a z-unfold plus a 2D convolution (a drop-in for
-``lax.conv_general_dilated``).
+"""3D convolution as an unfold plus a 2D convolution, with a hand-written backward
+(a drop-in for ``lax.conv_general_dilated``).
 
-Why: on CPU, XLA's 3D convolution path runs the small-channel convolutions of
-V2V and the VTP head at a few GFLOP/s (a k7, 17 -> 16 conv on an 80x80x20 grid took
-~2.6 s, about 10x slower than the same FLOPs as a 2D conv). Unfolding the z taps
-into channels, ``[B, X, Y, Z, C] -> [B*Z, X, Y, kz*C]``, turns the 3D conv into one 2D
-conv with a ``[kx, ky, kz*C, O]`` kernel, which XLA runs far faster (3-14x forward and
-backward in ``benchmarks/RESULTS.md``), at the cost of a kz-times larger input
-buffer. The result is the same convolution (same kernel layout and values): only
-the order of the floating-point sums differs.
+Why: on CPU, XLA's 3D convolution path runs the small-channel convolutions of V2V and
+the VTP head at a few GFLOP/s (a k7, 17 -> 16 conv on an 80x80x20 grid took ~2.6 s, about
+10x slower than the same FLOPs as a 2D conv). Unfolding one axis's taps into channels
+turns the 3D conv into one 2D conv with a [k, k, k*C, O] kernel, which XLA runs far
+faster, at the cost of a k-times larger input buffer:
 
-Only the case the models use is rewritten (NDHWC / DHWIO, stride 1, no dilation,
-one feature group); anything else falls through to ``lax.conv_general_dilated``.
+* x-unfold (kernels up to 5): ``[B, X, Y, Z, C] -> [B*X', Y, Z, kx*C]`` needs no
+  transpose of the activations in or out (x is already the outer axis), which the
+  z-unfold's moving of z in front cost (a 14 ms copy of the VTP decoder's input);
+* z-unfold (kernels of 7 and more, V2V's front conv): ``[B*Z', X, Y, kz*C]``, faster
+  there (608 against 764 ms forward at 80x80x20, 17 -> 16, 2-core AMD EPYC).
+
+The backward is a ``custom_vjp``: the input gradient is autodiff's (a 2D conv), but
+autodiff's kernel gradient is a 2D convolution whose window is the whole image (16x16 for
+a head cube, 80x80 for the CPN), which XLA's CPU path runs slowly. Where that loses, the
+kernel gradient is instead ky*kz matrix products, ``dW[:, j, k] = U_jk^T G`` with U_jk the
+[N, kx*C] x-unfolded input shifted by (j, k) and G the [N, O] output gradient
+(``_kernel_grad_products``): fwd + bwd of a 128 -> 256 conv at 30^3 5.7 -> 2.4 s, of
+32 -> 32 at 80x80x20 1.5 -> 0.6 s. Thin outputs with short taps (17 -> 17) keep
+autodiff's, which wins there (``_use_kernel_grad_products``).
+
+Thin outputs from wide inputs (C >= 4 O: the VTP decoder's 512 -> 17 and 128 -> 17)
+run as output-side products instead (``_output_products_conv``): one [N, C] x
+[C, k^3 O] matrix product gives every tap's contribution, and the output sums k^3
+shifted slices of it, 27x as many floats as the output but few, since O is small. Its
+custom backward is two products with an input-side unfold of the thin gradient:
+fwd + bwd of 512 -> 17 at 30^3 2035 -> 768 ms, 128 -> 17 at 16^3 62 -> 47 ms.
+
+The result is the same convolution (same kernel layout and values): only the order of
+the floating-point sums differs. Only the case the models use is rewritten (NDHWC /
+DHWIO, stride 1, no dilation, one feature group); anything else falls through to
+``lax.conv_general_dilated``. The custom backward supports reverse mode at any order
+(``grad`` of ``grad``) but not forward mode (``jvp``); ``conv_general_dilated_autodiff``
+is the same forward with autodiff's backward, for forward-mode users.
 """
 
+import functools
+
+import jax
 import jax.numpy as jnp
 from jax import lax
 
@@ -22,6 +48,18 @@ from vtp_jax.ops.mixed_matmul import matmul
 
 _NDHWC = lax.ConvDimensionNumbers(lhs_spec=(0, 4, 1, 2, 3), rhs_spec=(4, 3, 0, 1, 2),
                                   out_spec=(0, 4, 1, 2, 3))
+# Kernels at least this long in x run as a z-unfold, shorter ones as an x-unfold.
+Z_UNFOLD_MIN_KERNEL = 7
+# The kernel gradient runs as products when the output has at least this many channels
+# or the kernel at least this many taps (2-core AMD EPYC, fwd + bwd, x-unfold forward:
+# 32 -> 32 at 80x80x20 2352 -> 611 ms, k7 17 -> 16 kernel gradient 1697 -> 1111 ms, but
+# 512 -> 17 at 30^3 1772 -> 2582 ms and 128 -> 17 at 16^3 56 -> 75 ms, which now run
+# as output-side products anyway).
+KERNEL_GRAD_MIN_OUT = 32
+KERNEL_GRAD_MIN_TAPS = 125
+# Convolutions with at least this many times more input than output channels run as
+# output-side products (17 -> 17 does not: 12 -> 29 ms fwd + bwd at 16^3).
+OUTPUT_PRODUCTS_MIN_RATIO = 4
 
 
 def _is_ndhwc(dimension_numbers) -> bool:
@@ -36,46 +74,206 @@ def _ones(values) -> bool:
     return values is None or all(v == 1 for v in values)
 
 
+def _fast_case(lhs, rhs, window_strides, lhs_dilation, rhs_dilation, dimension_numbers,
+               feature_group_count, batch_group_count) -> bool:
+    return (lhs.ndim == 5 and rhs.ndim == 5 and _is_ndhwc(dimension_numbers)
+            and _ones(window_strides) and _ones(lhs_dilation) and _ones(rhs_dilation)
+            and feature_group_count == 1 and batch_group_count == 1)
+
+
+def _pads(lhs, rhs, padding) -> tuple[tuple[int, int], ...]:
+    if isinstance(padding, str):
+        padding = lax.padtype_to_pads(lhs.shape[1:4], rhs.shape[:3], (1, 1, 1), padding)
+    return tuple(tuple(int(v) for v in p) for p in padding)
+
+
+def _unfold_conv(lhs, rhs, pads, precision=None, preferred_element_type=None):
+    """The 3D conv as one 2D conv over an x- or z-unfolded input (see the module doc).
+
+    Args:
+      lhs: [B, X, Y, Z, C]; rhs: [kx, ky, kz, C, O]; pads: ((lo, hi),) * 3.
+
+    Returns:
+      [B, X', Y', Z', O].
+    """
+    b, x, y, z, c = lhs.shape
+    kx, ky, kz, _, o = rhs.shape
+    conv2d = functools.partial(lax.conv_general_dilated, window_strides=(1, 1),
+                               dimension_numbers=("NHWC", "HWIO", "NHWC"),
+                               precision=precision,
+                               preferred_element_type=preferred_element_type)
+    if kx >= Z_UNFOLD_MIN_KERNEL:
+        px, py, (z_lo, z_hi) = pads
+        padded = jnp.pad(lhs, ((0, 0), (0, 0), (0, 0), (z_lo, z_hi), (0, 0)))
+        z_out = z + z_lo + z_hi - kz + 1
+        # Tap l of the z window, on channels in (kz, C) order: rhs.reshape(kx, ky, kz*C, O).
+        cols = jnp.concatenate([padded[:, :, :, l:l + z_out] for l in range(kz)], axis=-1)
+        cols = cols.transpose(0, 3, 1, 2, 4).reshape(b * z_out, x, y, kz * c)
+        out = conv2d(cols, rhs.reshape(kx, ky, kz * c, o), padding=(px, py))  # [B*Z',X',Y',O]
+        return out.reshape(b, z_out, *out.shape[1:3], o).transpose(0, 2, 3, 1, 4)
+    (x_lo, x_hi), py, pz = pads
+    padded = jnp.pad(lhs, ((0, 0), (x_lo, x_hi), (0, 0), (0, 0), (0, 0)))
+    x_out = x + x_lo + x_hi - kx + 1
+    # Tap i of the x window, on channels in (kx, C) order to match the kernel below.
+    cols = jnp.concatenate([padded[:, i:i + x_out] for i in range(kx)], axis=-1)
+    cols = cols.reshape(b * x_out, y, z, kx * c)  # [B*X', Y, Z, kx*C]
+    kernel = rhs.transpose(1, 2, 0, 3, 4).reshape(ky, kz, kx * c, o)  # [ky, kz, kx*C, O]
+    out = conv2d(cols, kernel, padding=(py, pz))  # [B*X', Y', Z', O]
+    return out.reshape(b, x_out, *out.shape[1:3], o)
+
+
+def _output_products_conv(lhs, rhs, pads, precision=None, preferred_element_type=None):
+    """The 3D conv as output-side products: ``T = x W'`` with W' [C, (kx, ky, kz, O)],
+    then ``y[v] = sum_t T[v + t - lo, t]`` over the k^3 taps t (zero outside the input).
+    Arguments and result as ``_unfold_conv``'s.
+    """
+    b, x, y, z, c = lhs.shape
+    kx, ky, kz, _, o = rhs.shape
+    x_out, y_out, z_out = (n + lo + hi - k + 1 for n, (lo, hi), k in
+                           zip((x, y, z), pads, (kx, ky, kz)))
+    per_tap = jnp.dot(lhs.reshape(-1, c), _tap_major(rhs), precision=precision,
+                      preferred_element_type=preferred_element_type)
+    per_tap = jnp.pad(per_tap.reshape(b, x, y, z, kx * ky * kz, o),
+                      ((0, 0), *pads, (0, 0), (0, 0)))  # [B, X+lo+hi, Y.., Z.., k^3, O]
+    out, t = None, 0
+    for i in range(kx):
+        for j in range(ky):
+            for k in range(kz):
+                term = per_tap[:, i:i + x_out, j:j + y_out, k:k + z_out, t]
+                out = term if out is None else out + term
+                t += 1
+    return out
+
+
+def _tap_major(rhs):
+    """[kx, ky, kz, C, O] -> [C, (kx, ky, kz, O)]."""
+    kx, ky, kz, c, o = rhs.shape
+    return rhs.transpose(3, 0, 1, 2, 4).reshape(c, kx * ky * kz * o)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def _output_products(lhs, rhs, pads, precision, preferred_element_type):
+    return _output_products_conv(lhs, rhs, pads, precision, preferred_element_type)
+
+
+def _output_products_fwd(lhs, rhs, pads, precision, preferred_element_type):
+    return (_output_products_conv(lhs, rhs, pads, precision, preferred_element_type),
+            (lhs, rhs))
+
+
+def _output_products_bwd(pads, precision, preferred_element_type, residuals, g):
+    # The gradient of the per-tap products is an input-side unfold of the thin g:
+    # dT[w, t] = g[w + lo - t] (zero outside), k^3 slices of one padded g. Autodiff's
+    # transpose of the shifted sum instead adds k^3 full-size pads (25 ms against ~3 ms
+    # for the 128 -> 17 decoder conv at 16^3).
+    lhs, rhs = residuals
+    b, x, y, z, c = lhs.shape
+    kx, ky, kz, _, o = rhs.shape
+    g = g.astype(lhs.dtype)
+    padded = lax.pad(g, jnp.zeros((), g.dtype),
+                     [(0, 0, 0)] + [(k - 1 - lo, k - 1 - hi, 0)
+                                    for (lo, hi), k in zip(pads, (kx, ky, kz))] + [(0, 0, 0)])
+    d_tap = jnp.concatenate(
+        [padded[:, kx - 1 - i:kx - 1 - i + x, ky - 1 - j:ky - 1 - j + y,
+                kz - 1 - k:kz - 1 - k + z] for i in range(kx) for j in range(ky)
+         for k in range(kz)], axis=-1).reshape(-1, kx * ky * kz * o)  # [N, (k^3, O)]
+    kernel = _tap_major(rhs)  # [C, (k^3, O)]
+    d_lhs = jnp.dot(d_tap, kernel.T, precision=precision).reshape(lhs.shape)
+    d_kernel = jnp.dot(lhs.reshape(-1, c).T, d_tap, precision=precision)  # [C, (k^3, O)]
+    d_rhs = d_kernel.reshape(c, kx, ky, kz, o).transpose(1, 2, 3, 0, 4)
+    return d_lhs.astype(lhs.dtype), d_rhs.astype(rhs.dtype)
+
+
+_output_products.defvjp(_output_products_fwd, _output_products_bwd)
+
+
+def _use_output_products(rhs_shape) -> bool:
+    return rhs_shape[3] >= OUTPUT_PRODUCTS_MIN_RATIO * rhs_shape[4]
+
+
+def _use_kernel_grad_products(rhs_shape) -> bool:
+    kx, ky, kz, _, o = rhs_shape
+    return o >= KERNEL_GRAD_MIN_OUT or kx * ky * kz >= KERNEL_GRAD_MIN_TAPS
+
+
+def _kernel_grad_products(lhs, g, rhs_shape, pads):
+    """dL/dW of the stride-1 conv as ky*kz products of [N, kx*C]^T [N, O].
+
+    Args:
+      lhs: [B, X, Y, Z, C] conv input; g: [B, X', Y', Z', O] output gradient.
+
+    Returns:
+      [kx, ky, kz, C, O].
+    """
+    kx, ky, kz, c, o = rhs_shape
+    _, x_out, y_out, z_out, _ = g.shape
+    padded = jnp.pad(lhs, ((0, 0), *pads, (0, 0)))
+    cols = jnp.concatenate([padded[:, i:i + x_out] for i in range(kx)], axis=-1)
+    rows_g = g.reshape(-1, o)  # [N, O]
+    blocks = [jnp.dot(cols[:, :, j:j + y_out, k:k + z_out].reshape(-1, kx * c).T, rows_g)
+              for j in range(ky) for k in range(kz)]  # each [kx*C, O]
+    return jnp.stack(blocks).reshape(ky, kz, kx, c, o).transpose(2, 0, 1, 3, 4)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def _conv(lhs, rhs, pads, precision, preferred_element_type):
+    return _unfold_conv(lhs, rhs, pads, precision, preferred_element_type)
+
+
+def _conv_fwd(lhs, rhs, pads, precision, preferred_element_type):
+    return _unfold_conv(lhs, rhs, pads, precision, preferred_element_type), (lhs, rhs)
+
+
+def _conv_bwd(pads, precision, preferred_element_type, residuals, g):
+    lhs, rhs = residuals
+    forward = functools.partial(_unfold_conv, pads=pads, precision=precision,
+                                preferred_element_type=preferred_element_type)
+    d_lhs, = jax.vjp(lambda l: forward(l, rhs), lhs)[1](g)
+    if _use_kernel_grad_products(rhs.shape):
+        d_rhs = _kernel_grad_products(lhs, g.astype(lhs.dtype), rhs.shape, pads)
+    else:
+        d_rhs, = jax.vjp(lambda w: forward(lhs, w), rhs)[1](g)
+    return d_lhs.astype(lhs.dtype), d_rhs.astype(rhs.dtype)
+
+
+_conv.defvjp(_conv_fwd, _conv_bwd)
+
+
 def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
                          rhs_dilation=None, dimension_numbers=None, feature_group_count=1,
-                         batch_group_count=1, precision=None, preferred_element_type=None):
-    """``lax.conv_general_dilated`` with the NDHWC stride-1 case run as z-unfold + 2D conv.
+                         batch_group_count=1, precision=None, preferred_element_type=None,
+                         *, custom_backward: bool = True):
+    """``lax.conv_general_dilated`` with the NDHWC stride-1 case run as an unfolded 2D
+    conv (and, with ``custom_backward``, the module doc's backward).
 
     Note: B batch, X Y Z spatial, C input and O output channels.
 
     Args: as ``lax.conv_general_dilated``; the fast path needs lhs [B, X, Y, Z, C], rhs
       [kx, ky, kz, C, O], unit strides and dilations, one group.
+      custom_backward: the hand-written VJP (reverse mode only); False keeps autodiff's.
 
     Returns:
       [B, X', Y', Z', O], identical in layout and (up to summation order) in value to
       ``lax.conv_general_dilated``.
     """
-    fast = (lhs.ndim == 5 and _is_ndhwc(dimension_numbers) and _ones(window_strides)
-            and _ones(lhs_dilation) and _ones(rhs_dilation) and feature_group_count == 1
-            and batch_group_count == 1)
-    if not fast:
+    if not _fast_case(lhs, rhs, window_strides, lhs_dilation, rhs_dilation,
+                      dimension_numbers, feature_group_count, batch_group_count):
         return lax.conv_general_dilated(
             lhs, rhs, window_strides, padding, lhs_dilation=lhs_dilation,
             rhs_dilation=rhs_dilation, dimension_numbers=dimension_numbers,
             feature_group_count=feature_group_count, batch_group_count=batch_group_count,
             precision=precision, preferred_element_type=preferred_element_type)
-    b, x, y, z, c = lhs.shape
-    kx, ky, kz, _, o = rhs.shape
-    if isinstance(padding, str):
-        padding = lax.padtype_to_pads((x, y, z), (kx, ky, kz), (1, 1, 1), padding)
-    (px, py, (z_lo, z_hi)) = [tuple(p) for p in padding]
-    padded = jnp.pad(lhs, ((0, 0), (0, 0), (0, 0), (z_lo, z_hi), (0, 0)))
-    z_out = z + z_lo + z_hi - kz + 1
-    # Tap i of the z window, concatenated on channels in (kz, C) order to match
-    # rhs.reshape(kx, ky, kz * C, O).
-    cols = jnp.concatenate([padded[:, :, :, i:i + z_out] for i in range(kz)], axis=-1)
-    cols = cols.transpose(0, 3, 1, 2, 4).reshape(b * z_out, x, y, kz * c)  # [B*Z', X, Y, kz*C]
-    out = lax.conv_general_dilated(
-        cols, rhs.reshape(kx, ky, kz * c, o), (1, 1), (px, py),
-        dimension_numbers=("NHWC", "HWIO", "NHWC"), precision=precision,
-        preferred_element_type=preferred_element_type)  # [B*Z', X', Y', O]
-    x_out, y_out = out.shape[1], out.shape[2]
-    return out.reshape(b, z_out, x_out, y_out, o).transpose(0, 2, 3, 1, 4)  # [B, X', Y', Z', O]
+    pads = _pads(lhs, rhs, padding)
+    products = _use_output_products(rhs.shape)
+    if custom_backward:
+        fn = _output_products if products else _conv
+    else:
+        fn = _output_products_conv if products else _unfold_conv
+    return fn(lhs, rhs, pads, precision, preferred_element_type)
+
+
+conv_general_dilated_autodiff = functools.partial(conv_general_dilated,
+                                                  custom_backward=False)
 
 
 def conv_transpose_2x(x, kernel):
@@ -158,9 +356,8 @@ def conv_general_dilated_in(dtype: str):
     def conv(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
              dimension_numbers=None, feature_group_count=1, batch_group_count=1,
              precision=None, preferred_element_type=None):
-        if not (lhs.ndim == 5 and _is_ndhwc(dimension_numbers) and _ones(window_strides)
-                and _ones(lhs_dilation) and _ones(rhs_dilation) and feature_group_count == 1
-                and batch_group_count == 1 and rhs.ndim == 5
+        if not (_fast_case(lhs, rhs, window_strides, lhs_dilation, rhs_dilation,
+                           dimension_numbers, feature_group_count, batch_group_count)
                 and min(rhs.shape[3], rhs.shape[4]) >= MATMUL_MIN_CHANNELS):
             return conv_general_dilated(
                 lhs, rhs, window_strides, padding, lhs_dilation, rhs_dilation,

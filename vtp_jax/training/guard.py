@@ -1,7 +1,7 @@
 """Finite-loss guard: skip updates with a non-finite loss or gradient, stop after M in a row.
 
-The device part (:func:`all_finite`, :func:`guard_state`) is pure and runs inside the jitted
-train step. It is written with ``optax.tree_utils.tree_where`` rather than
+The device part (:func:`all_finite`, :func:`guarded_update`) is pure and runs inside the jitted
+train step. It is written with ``lax.cond`` rather than
 ``optax.apply_if_finite`` because that wrapper only looks at the gradients (not the loss),
 does not protect the BatchNorm statistics (a NaN batch would poison ``batch_stats`` through the
 forward pass) and gives up after ``max_consecutive_errors``, applying the bad update anyway.
@@ -11,7 +11,6 @@ the sample indices of the batches that caused it.
 
 import jax
 import jax.numpy as jnp
-import optax
 
 from vtp_jax.training.state import TrainState
 
@@ -47,33 +46,35 @@ def all_finite(loss: jax.Array, grads) -> jax.Array:
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(loss)), *leaves]))
 
 
-def guard_state(old: TrainState, new: TrainState, finite: jax.Array) -> TrainState:
-    """Keeps ``new`` if ``finite`` else ``old``'s params, batch_stats and opt_state.
+def guarded_update(state: TrainState, finite: jax.Array, update_fn) -> TrainState:
+    """Applies ``update_fn`` if ``finite``, else keeps ``state``'s params, batch_stats and
+    opt_state; always advances ``step`` and updates the skip counters.
 
-    ``step`` is always taken from ``new`` so the loop moves on to the next batch (and the next
-    PRNG key); the skip counters are updated.
+    The update runs inside ``lax.cond`` rather than being computed and then selected leaf
+    by leaf (``tree_where``): with a select, XLA fuses the all-leaves finiteness test into
+    every parameter's update kernel (one copy per leaf: ~100 leaves x ~100 inputs), which
+    doubled the train step's compile time; the cond computes the flag once, and a skipped
+    step does not compute the update at all.
 
     Args:
-        old: the state before the step.
-        new: the candidate state after the update.
+        state: the state before the step.
         finite: [] bool from :func:`all_finite`.
+        update_fn: ``() -> (params, batch_stats, opt_state)``, the candidate update.
 
     Returns:
-        The guarded state: ``skipped_steps`` reset to 0 on a finite step, else incremented;
-        ``total_skipped`` incremented on a skipped step.
+        The guarded state with ``step + 1``: ``skipped_steps`` reset to 0 on a finite step,
+        else incremented; ``total_skipped`` incremented on a skipped step.
     """
-    params, batch_stats, opt_state = optax.tree_utils.tree_where(
-        finite,
-        (new.params, new.batch_stats, new.opt_state),
-        (old.params, old.batch_stats, old.opt_state),
-    )
+    params, batch_stats, opt_state = jax.lax.cond(
+        finite, update_fn, lambda: (state.params, state.batch_stats, state.opt_state))
     bad = jnp.logical_not(finite).astype(jnp.int32)
-    return new.replace(
+    return state.replace(
+        step=state.step + 1,
         params=params,
         batch_stats=batch_stats,
         opt_state=opt_state,
-        skipped_steps=jnp.where(finite, 0, old.skipped_steps + 1).astype(jnp.int32),
-        total_skipped=(old.total_skipped + bad).astype(jnp.int32),
+        skipped_steps=jnp.where(finite, 0, state.skipped_steps + 1).astype(jnp.int32),
+        total_skipped=(state.total_skipped + bad).astype(jnp.int32),
     )
 
 

@@ -38,7 +38,7 @@ def make_train_step(loss_fn: LossFn, tx: optax.GradientTransformation):
     """``train_step(state, batch, loop_key) -> (state, metrics)``, pure, to be jitted once.
 
     The step key is ``fold_in(loop_key, state.step)``. A non-finite loss or gradient leaves
-    params, batch_stats and opt_state unchanged (``guard.guard_state``) but still advances
+    params, batch_stats and opt_state unchanged (``guard.guarded_update``) but still advances
     ``state.step``. ``metrics`` holds the ``loss_fn`` metrics plus "loss", "grad_norm",
     "skipped" ([] bool) and the counters "skipped_steps" and "total_skipped".
     """
@@ -51,15 +51,13 @@ def make_train_step(loss_fn: LossFn, tx: optax.GradientTransformation):
 
         grad_fn = jax.value_and_grad(objective, has_aux=True)
         (loss, (batch_stats, metrics)), grads = grad_fn(state.params)
-        updates, opt_state = tx.update(grads, state.opt_state, state.params)
-        candidate = state.replace(
-            step=state.step + 1,
-            params=optax.apply_updates(state.params, updates),
-            batch_stats=batch_stats,
-            opt_state=opt_state,
-        )
         finite = guard.all_finite(loss, grads)
-        new_state = guard.guard_state(state, candidate, finite)
+
+        def update():
+            updates, opt_state = tx.update(grads, state.opt_state, state.params)
+            return optax.apply_updates(state.params, updates), batch_stats, opt_state
+
+        new_state = guard.guarded_update(state, finite, update)
         metrics = {
             **metrics,
             "loss": loss,

@@ -126,4 +126,14 @@ def create_train_state(
     if sharding is None:
         sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     out_shardings = jax.tree.map(lambda _: sharding, abstract)
-    return jax.jit(lambda k: _init_state(init_fn, tx, k), out_shardings=out_shardings)(key)
+    init = jax.jit(lambda k: _init_state(init_fn, tx, k), out_shardings=out_shardings)
+    # Runs once, so it is compiled without LLVM's optimisations: the initialisers' unrolled
+    # threefry rounds made it the slowest program to compile (29 s against 3.5 s for the
+    # smoke model on a 2-core CPU) while running in milliseconds either way. The random
+    # bits are the same (threefry is integer arithmetic); a normal initialiser's erfinv
+    # can differ in the last bit.
+    return init.lower(key).compile(INIT_COMPILER_OPTIONS)(key)
+
+
+# XLA debug options for programs that run once (``create_train_state``).
+INIT_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
