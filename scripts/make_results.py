@@ -161,14 +161,18 @@ def _ablation_table(path: pathlib.Path, title: str = "Ablations") -> list[str]:
         "| variant | head | head params | seeds | PCP avg | MPJPE mm | recall@500 | train steps/s |",
         "|---|---|---|---|---|---|---|---|",
     ]
+    def mean_rate(variant):
+        """Mean train steps/s over the variant's seeds (NaN where a run did not log it)."""
+        rates = [r["train_steps_per_sec"] or float("nan") for r in by_variant[variant]]
+        return sum(rates) / len(rates)
+
     order = [v for v in campus_ablation.VARIANTS if v in by_variant]
     for variant in order:
         rs = sorted(by_variant[variant], key=lambda r: r["seed"])
-        rate = [r["train_steps_per_sec"] or float("nan") for r in rs]
         lines.append("| " + " | ".join(map(str, [
             variant, rs[0]["description"], f"{rs[0]['head_params']:,}", len(rs),
             cell([r["pcp_average"] for r in rs], ".2f"), cell([r["mpjpe_mm"] for r in rs], ".1f"),
-            cell([r["recall_500"] for r in rs], ".1f"), f"{sum(rate) / len(rate):.2f}"])) + " |")
+            cell([r["recall_500"] for r in rs], ".1f"), f"{mean_rate(variant):.2f}"])) + " |")
 
     def mean_pcp(variant):
         rs = by_variant.get(variant, [])
@@ -200,13 +204,9 @@ def _ablation_table(path: pathlib.Path, title: str = "Ablations") -> list[str]:
         def params(variant):
             return f"{by_variant[variant][0]['head_params']:,}"
 
-        def rate(variant):
-            rs = [r["train_steps_per_sec"] or float("nan") for r in by_variant[variant]]
-            return sum(rs) / len(rs)
-
         lines += ["", f"VTP head against the PRN baseline at this budget: PCP {mean_pcp('both'):.1f} "
                   f"vs {mean_pcp('prn'):.1f}, with {params('both')} against {params('prn')} "
-                  f"head parameters and {rate('both'):.2f} against {rate('prn'):.2f} train "
+                  f"head parameters and {mean_rate('both'):.2f} against {mean_rate('prn'):.2f} train "
                   "steps/s on this CPU."]
         if "emb128" in by_variant:
             lines[-1] += (f" The same VTP head with embedding 128 ({params('emb128')} "

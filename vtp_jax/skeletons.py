@@ -18,6 +18,8 @@ COCO17_NAMES = (
     "r_ankle",
 )
 NUM_COCO_JOINTS = len(COCO17_NAMES)
+# COCO-17 left and right hip: the root (mid-hip) of a person is their mean.
+COCO17_HIPS = (11, 12)
 # Left/right index pairs of COCO-17 (for flips and swaps).
 COCO17_LEFT_RIGHT = ((1, 2), (3, 4), (5, 6), (7, 8), (9, 10), (11, 12), (13, 14), (15, 16))
 # Bones to draw a COCO-17 skeleton.

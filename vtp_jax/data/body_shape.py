@@ -36,11 +36,13 @@ import dataclasses
 
 import numpy as np
 
+from vtp_jax import skeletons
+
 _UPPER_BODY = tuple(range(11))  # face, shoulders, elbows, wrists
 _FACE = (0, 1, 2, 3, 4)  # nose, eyes, ears
 _LOWER_LEGS = (13, 14, 15, 16)  # knees, ankles
 _ANKLES = (15, 16)
-_HIPS = (11, 12)
+_HIPS = skeletons.COCO17_HIPS
 _SHOULDERS = (5, 6)
 
 

@@ -59,7 +59,7 @@ from vtp_jax.geometry.cameras import Camera
 from vtp_jax.geometry.voxels import VoxelGrid
 
 
-ROOT_JOINTS = (11, 12)  # COCO left/right hip: the root is their mean.
+ROOT_JOINTS = skeletons.COCO17_HIPS  # the root is their mean
 JOINT_LAYOUTS = tuple(skeletons.JOINT_LAYOUTS)
 # Panoptic-15 amplitudes are drawn as COCO-17 ones and gathered from these COCO ids:
 # shared joints keep their COCO rule; neck and body centre take the independent draws
