@@ -323,9 +323,7 @@ def conv3d_matmuls(lhs, rhs, padding="SAME", *, dtype: str = "bfloat16"):
     if c_in != c:
         raise ValueError(f"conv3d_matmuls (vtp_jax/ops/conv3d.py): rhs [kx, ky, kz, C, O] must "
                          f"have C = {c} (lhs channels), got rhs {rhs.shape}")
-    if isinstance(padding, str):
-        padding = lax.padtype_to_pads((x, y, z), (kx, ky, kz), (1, 1, 1), padding)
-    padding = [tuple(p) for p in padding]
+    padding = _pads(lhs, rhs, padding)
     padded = jnp.pad(lhs, ((0, 0), *padding, (0, 0)))
     x_out, y_out, z_out = (n + lo + hi - k + 1 for n, (lo, hi), k in
                            zip((x, y, z), padding, (kx, ky, kz)))
