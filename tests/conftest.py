@@ -1,5 +1,9 @@
-"""Shared test settings: strict JAX, PRNG keys, the real-data directory."""
+"""Shared test settings: strict JAX, PRNG keys, the real-data directory, a trained
+smoke run."""
 
+import contextlib
+import fcntl
+import json
 import os
 import pathlib
 
@@ -122,3 +126,40 @@ def check_heatmap_peaks():
         return checked
 
     return check
+
+
+@contextlib.contextmanager
+def _file_lock(path: pathlib.Path):
+    """An exclusive ``flock`` on ``path`` (created if missing), released on exit."""
+    with open(path, "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+@pytest.fixture(scope="session")
+def smoke_run(tmp_path_factory):
+    """``(workdir, final evaluation dict)`` of one 3-step ``configs/smoke.py`` run, shared by
+    every test file of the session. Treat it as read-only (copy it to change it).
+
+    Under pytest-xdist the workers of one run share a base folder: the first worker to
+    ask trains the run under a file lock and the others wait for it, instead of each
+    tracing and training the same model again (the most expensive fixture of the suite).
+    """
+    from configs import smoke
+    from vtp_jax.training import experiment
+
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = tmp_path_factory.getbasetemp().parent  # this run's, shared by its workers
+    else:
+        root = tmp_path_factory.mktemp("shared")
+    workdir, done = root / "smoke_run_3_steps", root / "smoke_run_3_steps.json"
+    with _file_lock(root / "smoke_run_3_steps.lock"):
+        if not done.is_file():
+            result = experiment.train_and_evaluate(smoke.get_config("steps=3"), workdir)
+            tmp = done.with_suffix(".tmp")
+            tmp.write_text(json.dumps(result))
+            tmp.replace(done)
+    return workdir, json.loads(done.read_text())

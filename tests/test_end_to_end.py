@@ -18,6 +18,8 @@ import pytest
 
 from configs import smoke
 from vtp_jax import evaluation
+from vtp_jax.data.campus_json import read_campus_3d
+from vtp_jax.data.shelf_campus import TEST_FRAMES
 from vtp_jax.training import experiment
 
 
@@ -25,19 +27,18 @@ REPO = pathlib.Path(__file__).resolve().parent.parent
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    """Workdirs of a 2-then-3-step run and of an uninterrupted 3-step run."""
-    root = tmp_path_factory.mktemp("smoke")
-    resumed, straight = root / "resumed", root / "straight"
-    results = {}
-    for workdir, steps in ((resumed, 2), (resumed, 3), (straight, 3)):
-        config = smoke.get_config(f"steps={steps}")
-        results[(workdir, steps)] = experiment.train_and_evaluate(config, workdir)
-    return resumed, straight, results
+def trained(tmp_path_factory, smoke_run):
+    """Workdirs of a 2-then-3-step run and of the uninterrupted 3-step run (``smoke_run``,
+    shared with other test files: read-only), and the latter's final evaluation."""
+    resumed = tmp_path_factory.mktemp("smoke") / "resumed"
+    for steps in (2, 3):
+        experiment.train_and_evaluate(smoke.get_config(f"steps={steps}"), resumed)
+    straight, final = smoke_run
+    return resumed, straight, final
 
 
 def test_resume_is_bitwise_identical(trained):
-    resumed, straight, results = trained
+    resumed, straight, final = trained
     config = smoke.get_config("steps=3")
     a, step_a = experiment.restore_variables(config, resumed)
     b, step_b = experiment.restore_variables(config, straight)
@@ -47,7 +48,6 @@ def test_resume_is_bitwise_identical(trained):
     metrics = [json.loads(line) for line in (resumed / "metrics.jsonl").read_text().splitlines()]
     assert [m["step"] for m in metrics if "loss" in m] == [1, 2, 3]
     assert all(np.isfinite(m["loss"]) for m in metrics if "loss" in m)
-    final = results[(straight, 3)]
     assert final["frames"] == 2 and "ap_25" in final
 
 
@@ -71,13 +71,21 @@ def test_release_fixture_evaluation(trained, data_file, dataset):
 def test_campus_projected_gt_with_noise(trained, data_file):
     seq = data_file("campus_seq1/annotation_3d.json").parent
     calibration = data_file("calibration/calibration_campus.json")
+    # The annotation covers every protocol test frame (350-470 and 650-750 inclusive),
+    # so the default evaluation scores all 222; the model runs on four across the gap.
+    joints14 = read_campus_3d(seq / "annotation_3d.json")[0]
+    assert len([f for f in TEST_FRAMES["campus"] if f < joints14.shape[0]]) == 222
     config = smoke.get_config("dataset=campus")
+    frames = TEST_FRAMES["campus"][119:123]
+    assert frames == [469, 470, 650, 651]
     result = evaluation.run(config, _variables(trained), "campus_projected", data_dir=seq,
-                            calibration=calibration, noise=experiment.build_noise(config,
-                                                                                  force=True))
-    assert result["frames"] == 222  # 350-470 and 650-750 inclusive
+                            calibration=calibration, frames=frames,
+                            noise=experiment.build_noise(config, force=True))
+    assert result["frames"] == 4
     assert result["input_2d"] == "projected GT + noise"
     assert result["num_actor_frames"] > 0
+    with pytest.raises(ValueError, match="frames= selects Shelf / Campus frames"):
+        evaluation.run(config, None, "panoptic", data_dir=seq, frames=[0])
 
 
 def test_panoptic_sample_ap(data_file):

@@ -45,7 +45,7 @@ def test_pose_l1_loss_reference(getkey):
     assert float(pose_l1_loss(pred, gt, vis, jnp.zeros(5, bool))) == 0.0
     with jax.enable_x64(True):
         p64, g64 = jnp.asarray(pred, jnp.float64) + 0.5, jnp.asarray(gt, jnp.float64)
-        check_grads(lambda p: pose_l1_loss(p, g64, vis, valid), (p64,), order=1,
+        check_grads(jax.jit(lambda p: pose_l1_loss(p, g64, vis, valid)), (p64,), order=1,
                     modes=("rev",))
 
 

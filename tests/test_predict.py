@@ -1,21 +1,22 @@
 """The ``vtp-predict`` CLI on the Shelf calibration + VoxelPose fixture detections.
 
-One tiny checkpoint (configs/smoke.py, 1 step) is trained once per module. Its
-``config.json`` gets ``model.threshold = 0`` so every proposal slot is valid: the
-1-step CPN scores ~1e-4, below the trained threshold, and with no valid people the
-schema and pose-equality checks below would have nothing to compare.
+One tiny checkpoint (configs/smoke.py, 3 steps: the session's shared ``smoke_run``,
+copied) serves the module. Its ``config.json`` gets ``model.threshold = 0`` so every
+proposal slot is valid: the barely trained CPN scores far below the trained threshold,
+and with no valid people the schema and pose-equality checks below would have nothing
+to compare.
 """
 
 import dataclasses
 import json
 import os
+import shutil
 import subprocess
 import sys
 
 import numpy as np
 import pytest
 
-from configs import smoke
 from vtp_jax import predict
 from vtp_jax.data import detections as det_lib
 from vtp_jax.data.calibration import load_calibration, save_calibration_voxelpose
@@ -33,9 +34,9 @@ DETECTIONS = "voxelpose_fixtures/shelf/pred_shelf_maskrcnn_hrnet_coco.pkl"
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    workdir = tmp_path_factory.mktemp("predict_ckpt")
-    experiment.train_and_evaluate(smoke.get_config("steps=1"), workdir)
+def checkpoint(tmp_path_factory, smoke_run):
+    workdir = tmp_path_factory.mktemp("predict_ckpt") / "run"
+    shutil.copytree(smoke_run[0], workdir)  # the shared run stays as it was
     path = workdir / "config.json"
     config = json.loads(path.read_text())
     config["model"]["threshold"] = 0.0
@@ -96,7 +97,7 @@ def test_worked_example_schema_npz_and_figures(worked_example, shelf):
     doc = json.loads((out / "poses.json").read_text())
     assert doc["format"] == "vtp-poses-v1" and doc["units"] == "mm"
     assert doc["cameras"] == list(cameras)
-    assert doc["checkpoint_step"] == 1
+    assert doc["checkpoint_step"] == 3
     space = doc["space"]
     assert {"center_mm", "size_mm", "shape"} <= set(space)
     assert len(space["center_mm"]) == len(space["size_mm"]) == len(space["shape"]) == 3

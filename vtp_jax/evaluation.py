@@ -343,14 +343,19 @@ SUMMARY_KEYS = {
 
 
 def run(config, variables, dataset: str, *, data_dir=None, pred_2d=None, calibration=None,
-        use_gt_roots=False, noise=None) -> dict:
+        use_gt_roots=False, noise=None, frames=None) -> dict:
     """Evaluates ``variables`` on ``dataset`` (one of ``DATASETS``); returns every number.
 
     ``data_dir``: the VoxelPose release folder (shelf, campus), the ``campus_seq1``
     folder (campus_projected) or a Panoptic sequence folder / a folder of them.
+    ``frames``: Shelf / Campus frame ids to score instead of the protocol's test frames
+    (a quick look; the published protocol is the default).
     """
     if dataset not in DATASETS:
         raise ValueError(f"evaluation.run: dataset {dataset!r}; expected one of {DATASETS}")
+    if frames is not None and dataset not in ("shelf", "campus", "campus_projected"):
+        raise ValueError(f"evaluation.run: frames= selects Shelf / Campus frames; "
+                         f"dataset {dataset!r} has its own frame set")
     if dataset == "synthetic":
         cameras, _ = experiment.build_cameras(config)
         val = SyntheticValidation(config, cameras, experiment.build_pose_bank(config))
@@ -364,14 +369,14 @@ def run(config, variables, dataset: str, *, data_dir=None, pred_2d=None, calibra
     data_dir = pathlib.Path(data_dir)
     if dataset in ("shelf", "campus"):
         return evaluate_release(config, variables, data_dir=data_dir, dataset=dataset,
-                                pred_2d=pred_2d, calibration=calibration,
+                                pred_2d=pred_2d, calibration=calibration, frames=frames,
                                 use_gt_roots=use_gt_roots)
     if dataset == "campus_projected":
         if calibration is None:
             raise ValueError("evaluation.run: campus_projected needs calibration_campus.json "
                              "(--calibration)")
         return evaluate_campus_projected(config, variables, seq_dir=data_dir,
-                                         calibration=calibration, noise=noise)
+                                         calibration=calibration, noise=noise, frames=frames)
     seq_dirs = [data_dir] if any(data_dir.glob("calibration_*.json")) else sorted(
         p for p in data_dir.iterdir() if any(p.glob("calibration_*.json")))
     if not seq_dirs:

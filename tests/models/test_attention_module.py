@@ -176,5 +176,5 @@ def test_gelu_is_the_exact_erf_gelu():
                                atol=2e-6)
     with jax.enable_x64(True):
         from jax.test_util import check_grads
-        check_grads(mattn.gelu, (jnp.linspace(-4.0, 4.0, 17, dtype=jnp.float64),), order=2,
+        check_grads(jax.jit(mattn.gelu), (jnp.linspace(-4.0, 4.0, 17, dtype=jnp.float64),), order=2,
                     atol=1e-6, rtol=1e-6)

@@ -60,13 +60,14 @@ def test_grads_jit_vmap(getkey):
     with jax.enable_x64(True):
         args = (x.astype(jnp.float64), w.astype(jnp.float64))
         # The custom VJP is reverse-mode only (at any order); autodiff's path has both.
-        check_grads(f, args, order=2, modes=("rev",))
-        check_grads(f_autodiff, args, order=2, modes=("fwd", "rev"))
+        # Jitted: eager check_grads dispatches thousands of small ops one by one.
+        check_grads(jax.jit(f), args, order=2, modes=("rev",))
+        check_grads(jax.jit(f_autodiff), args, order=2, modes=("fwd", "rev"))
         # Output-side products (C >= 4 O), custom and autodiff backward.
         x8 = jax.random.normal(getkey(), (1, 4, 3, 5, 8), jnp.float64)
         w8 = jax.random.normal(getkey(), (3, 3, 3, 8, 2), jnp.float64)
-        check_grads(f, (x8, w8), order=2, modes=("rev",))
-        check_grads(f_autodiff, (x8, w8), order=2, modes=("fwd", "rev"))
+        check_grads(jax.jit(f), (x8, w8), order=2, modes=("rev",))
+        check_grads(jax.jit(f_autodiff), (x8, w8), order=2, modes=("fwd", "rev"))
     np.testing.assert_allclose(np.asarray(jax.jit(f)(x, w)), np.asarray(f(x, w)), rtol=1e-6,
                                atol=1e-6)
     batched = jax.vmap(f, in_axes=(0, None))(jnp.stack([x, 2 * x]), w)
@@ -123,7 +124,7 @@ def test_conv_transpose_2x_matches_flax(getkey):
     np.testing.assert_allclose(np.asarray(conv_transpose_2x(x, kernel)),
                                np.asarray(module.apply(variables, x)), rtol=1e-5, atol=1e-5)
     with jax.enable_x64(True):
-        check_grads(conv_transpose_2x, (x.astype(jnp.float64), kernel.astype(jnp.float64)),
+        check_grads(jax.jit(conv_transpose_2x), (x.astype(jnp.float64), kernel.astype(jnp.float64)),
                     order=2, modes=("fwd", "rev"))
 
 
@@ -150,7 +151,8 @@ def test_matmul_conv_grads_vmap_and_switch(getkey):
     loss = lambda f: lambda x, w: jnp.sum(jnp.sin(f(x, w)))  # noqa: E731
     with jax.enable_x64(True):
         x64, w64 = (jnp.asarray(np.asarray(t), jnp.float64) for t in (x, w))
-        check_grads(lambda x, w: conv3d_matmuls(x, w, "SAME", dtype="float32"), (x64, w64),
+        check_grads(jax.jit(lambda x, w: conv3d_matmuls(x, w, "SAME", dtype="float32")),
+                    (x64, w64),
                     order=1, modes=["rev"], atol=1e-5, rtol=1e-5)
     g16 = jax.jit(jax.grad(loss(lambda x, w: conv3d_matmuls(x, w)), argnums=(0, 1)))(x, w)
     g32 = jax.grad(loss(lambda x, w: _reference(x, w, "SAME")), argnums=(0, 1))(x, w)

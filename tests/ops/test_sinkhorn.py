@@ -188,7 +188,7 @@ def test_differentiable_topk_matches_library_loop(getkey, k, temperature):
         np.testing.assert_allclose(got[h], np_topk(np.asarray(x[h]), k, temperature), atol=1e-6)
     with jax.enable_x64(True):
         x64 = jnp.asarray(np.asarray(x[0]), jnp.float64)
-        check_grads(lambda a: sk.differentiable_topk(a, k, temperature), (x64,), order=1,
+        check_grads(jax.jit(lambda a: sk.differentiable_topk(a, k, temperature)), (x64,), order=1,
                     modes=("rev",))
 
 
