@@ -8,7 +8,8 @@ Per shape (the V2V CPN's and the VTP heads' convolutions, batch 1, "SAME" paddin
 with respect to both the input and the kernel. Columns: ``vtp_jax.ops.conv3d`` as the
 models use it (``conv_general_dilated``: unfold + custom backward / output-side
 products), the same forward with autodiff's backward (``conv_general_dilated_autodiff``),
-XLA's own 3D convolution (``lax.conv_general_dilated``) and, with ``--torch``, eager
+XLA's own 3D convolution (``lax.conv_general_dilated``), Winograd F(2x2x2, 3x3x3)
+(``vtp_jax.ops.winograd.conv3x3``, k3 only) and, with ``--torch``, eager
 ``torch.nn.Conv3d`` (2 threads). Medians of ``--runs`` after one warm-up call.
 """
 
@@ -25,7 +26,7 @@ from jax import lax
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import _timing  # noqa: E402
 
-from vtp_jax.ops import conv3d  # noqa: E402
+from vtp_jax.ops import conv3d, winograd  # noqa: E402
 
 
 DN = ("NDHWC", "DHWIO", "NDHWC")
@@ -42,11 +43,14 @@ SHAPES = {
     "head-s 17>17": ((16, 16, 16), 17, 17, 3),
     "rel 128>256": ((30, 30, 30), 128, 256, 3),
     "rel 512>17": ((30, 30, 30), 512, 17, 3),
+    "paper 256>256": ((32, 32, 32), 256, 256, 3),
 }
 JAX_PATHS = {
     "vtp_jax": conv3d.conv_general_dilated,
     "autodiff": conv3d.conv_general_dilated_autodiff,
     "xla3d": lax.conv_general_dilated,
+    # Winograd F(2x2x2, 3x3x3) with its own backward, whatever the dispatch thresholds.
+    "winograd": lambda x, w, *args, **kwargs: winograd.conv3x3(x, w),
 }
 
 
@@ -60,6 +64,9 @@ def bench_jax(spatial, c, o, k, runs):
     w = jax.random.normal(key_w, (k, k, k, c, o)) * 0.1
     out = {}
     for name, conv in JAX_PATHS.items():
+        if name == "winograd" and k != 3:
+            continue
+
         def f(x, w, conv=conv):
             return conv(x, w, (1, 1, 1), "SAME", dimension_numbers=DN)
 
@@ -106,7 +113,8 @@ def main(argv=None):
         if args.torch:
             row["torch"] = bench_torch(spatial, c, o, k, args.runs)
         results["shapes"][name] = row
-        cells = [f"{row[col]['forward_ms']:.1f} / {row[col]['fwd_bwd_ms']:.1f}" for col in columns]
+        cells = [f"{row[col]['forward_ms']:.1f} / {row[col]['fwd_bwd_ms']:.1f}" if col in row
+                 else "-" for col in columns]
         print(f"| {name} | " + " | ".join(cells) + " |", flush=True)
     if args.json:
         results["load_average_after"] = _timing.load_average()

@@ -1,6 +1,8 @@
 """The unfolded 3D convolution and its custom backward equal lax.conv_general_dilated
 (values, grads of both paths, jit, vmap)."""
 
+from unittest import mock
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -80,10 +82,11 @@ def test_grads_jit_vmap(getkey):
 
 # (kernel, C, O): products for the kernel gradient (O >= 32; >= 125 taps, z-unfold
 # forward) and autodiff's (thin output, short taps), with asymmetric padding.
-# Output-side products for C >= 4 O ((3, 3, 3), 12, 3).
+# Output-side products for C >= 4 O ((3, 3, 3), 12, 3); Winograd for k3 'SAME' with
+# 16+ channels each way ((3, 3, 3), 16, 16; the unfold with the other paddings).
 @pytest.mark.parametrize("kernel,c,o", [((3, 3, 3), 3, 32), ((5, 5, 5), 2, 3),
                                         ((7, 7, 7), 2, 3), ((3, 1, 5), 4, 5),
-                                        ((3, 3, 3), 12, 3)])
+                                        ((3, 3, 3), 12, 3), ((3, 3, 3), 16, 16)])
 @pytest.mark.parametrize("padding", ["SAME", "VALID", ((1, 2), (0, 1), (2, 0))])
 def test_custom_backward_matches_lax_grads(getkey, kernel, c, o, padding):
     x = jax.random.normal(getkey(), (2, 9, 8, 7, c))
@@ -94,19 +97,25 @@ def test_custom_backward_matches_lax_grads(getkey, kernel, c, o, padding):
         out, pullback = jax.vjp(lambda a, b: conv(a, b), x, w)
         return (out, *pullback(cot))
 
-    ours = jax.jit(lambda: vjp(lambda a, b: conv_general_dilated(
-        a, b, (1, 1, 1), padding, dimension_numbers=DN, precision=lax.Precision.HIGHEST)))()
+    with mock.patch.object(conv3d_ops, "WINOGRAD_MIN_VOXELS", 9 * 8 * 7):  # every branch
+        ours = jax.jit(lambda: vjp(lambda a, b: conv_general_dilated(
+            a, b, (1, 1, 1), padding, dimension_numbers=DN,
+            precision=lax.Precision.HIGHEST)))()
     want = vjp(lambda a, b: _reference(a, b, padding))
     expect_products = o >= conv3d_ops.KERNEL_GRAD_MIN_OUT or \
         np.prod(kernel) >= conv3d_ops.KERNEL_GRAD_MIN_TAPS
     assert conv3d_ops._use_kernel_grad_products(w.shape) == expect_products
     assert conv3d_ops._use_output_products(w.shape) == (c >= 4 * o)
+    pads = conv3d_ops._pads(x, w, padding)
+    winograd = kernel == (3, 3, 3) and min(c, o) >= 16 and padding == "SAME"
+    with mock.patch.object(conv3d_ops, "WINOGRAD_MIN_VOXELS", 9 * 8 * 7):
+        assert conv3d_ops._use_winograd(x, w, pads, None) == winograd
+    assert not conv3d_ops._use_winograd(x, w, pads, None)  # 9x8x7 < 16^3 voxels
     for got, ref, name in zip(ours, want, ("output", "d_lhs", "d_rhs")):
         scale = float(jnp.max(jnp.abs(ref)))
         np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-4,
                                    atol=1e-5 * scale, err_msg=name)
     # The kernel-gradient products alone, against lax's transpose.
-    pads = conv3d_ops._pads(x, w, padding)
     np.testing.assert_allclose(
         np.asarray(conv3d_ops._kernel_grad_products(x, cot, w.shape, pads)),
         np.asarray(want[2]), rtol=1e-4, atol=1e-5 * float(jnp.max(jnp.abs(want[2]))))

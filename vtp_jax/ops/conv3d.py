@@ -29,20 +29,27 @@ shifted slices of it, 27x as many floats as the output but few, since O is small
 custom backward is two products with an input-side unfold of the thin gradient:
 fwd + bwd of 512 -> 17 at 30^3 2035 -> 768 ms, 128 -> 17 at 16^3 62 -> 47 ms.
 
+3x3x3 'SAME' convolutions of at least 16 channels in and out on volumes of at least 16^3
+voxels (V2V's, the VTP conv branch's) run in the Winograd domain instead (``vtp_jax.ops.winograd``: 3.4x fewer
+multiplies, its own backward; ``WINOGRAD_MIN_CHANNELS``).
+
 The result is the same convolution (same kernel layout and values): only the order of
-the floating-point sums differs. Only the case the models use is rewritten (NDHWC /
-DHWIO, stride 1, no dilation, one feature group); anything else falls through to
+the floating-point sums (and, for Winograd, float32 round-off) differs. Only the case
+the models use is rewritten (NDHWC / DHWIO, stride 1, no dilation, one feature group);
+anything else falls through to
 ``lax.conv_general_dilated``. The custom backward supports reverse mode at any order
 (``grad`` of ``grad``) but not forward mode (``jvp``); ``conv_general_dilated_autodiff``
 is the same forward with autodiff's backward, for forward-mode users.
 """
 
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
 from jax import lax
 
+from vtp_jax.ops import winograd
 from vtp_jax.ops.mixed_matmul import matmul
 
 
@@ -60,6 +67,17 @@ KERNEL_GRAD_MIN_TAPS = 125
 # Convolutions with at least this many times more input than output channels run as
 # output-side products (17 -> 17 does not: 12 -> 29 ms fwd + bwd at 16^3).
 OUTPUT_PRODUCTS_MIN_RATIO = 4
+# 3x3x3 'SAME' convolutions with at least this many input and output channels (and not
+# thin-output) run as Winograd F(2x2x2, 3x3x3) (``vtp_jax.ops.winograd``); fwd + bwd on
+# the 2-core AMD EPYC, unfold -> Winograd: 32 -> 32 at 80x80x20 982 -> 638 ms, 64 -> 64
+# at 40x40x10 434 -> 144 ms, 128 -> 256 at 30^3 2459 -> 1221 ms, 32 -> 64 at 16^3 40 ->
+# 30 ms; 17 -> 32 at 16^3 is even (16 ms).
+WINOGRAD_MIN_CHANNELS = 16
+# ... and at least this many voxels per volume: on small cubes the transforms' many
+# small kernels cost more than the products save (cpu-tiny head, 8^3: forward 3.9 ->
+# 6.1 ms, train step 12.4 -> 17.2 ms with Winograd; cpu-small, 16^3: 67.7 -> 62.8 and
+# 240 -> 221 ms).
+WINOGRAD_MIN_VOXELS = 16 ** 3
 
 
 def _is_ndhwc(dimension_numbers) -> bool:
@@ -191,6 +209,13 @@ def _use_output_products(rhs_shape) -> bool:
     return rhs_shape[3] >= OUTPUT_PRODUCTS_MIN_RATIO * rhs_shape[4]
 
 
+def _use_winograd(lhs, rhs, pads, preferred_element_type) -> bool:
+    return (winograd.applies(rhs.shape, pads) and lhs.dtype == rhs.dtype == jnp.float32
+            and preferred_element_type in (None, jnp.float32)
+            and min(rhs.shape[3], rhs.shape[4]) >= WINOGRAD_MIN_CHANNELS
+            and math.prod(lhs.shape[1:4]) >= WINOGRAD_MIN_VOXELS)
+
+
 def _use_kernel_grad_products(rhs_shape) -> bool:
     kx, ky, kz, _, o = rhs_shape
     return o >= KERNEL_GRAD_MIN_OUT or kx * ky * kz >= KERNEL_GRAD_MIN_TAPS
@@ -265,6 +290,9 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
             precision=precision, preferred_element_type=preferred_element_type)
     pads = _pads(lhs, rhs, padding)
     products = _use_output_products(rhs.shape)
+    if (custom_backward and not products
+            and _use_winograd(lhs, rhs, pads, preferred_element_type)):
+        return winograd.conv3x3(lhs, rhs)
     if custom_backward:
         fn = _output_products if products else _conv
     else:
