@@ -83,15 +83,16 @@ def _jax_frame(preset, heatmaps_np, cameras, runs, warmup):
     head_vars = jax.jit(lambda k: head.init(
         k, jnp.zeros((MAX_PROPOSALS, *cube.shape, NUM_JOINTS)),
         jnp.ones(MAX_PROPOSALS, bool), train=False))(jax.random.key(2))
-    agg_cpn = jax.jit(lambda hm, cams: aggregate_views(hm, cams, capture, input_wh=INPUT_WH))
-    cpn = jax.jit(lambda v, vol: v2v.apply(v, vol.transpose(1, 2, 3, 0)[None],
-                                           train=False)[0, ..., 0])
+    agg_cpn = jax.jit(lambda hm, cams: aggregate_views(hm, cams, capture, input_wh=INPUT_WH,
+                                                       channels_last=True))
+    cpn = jax.jit(lambda v, vol: v2v.apply(v, vol[None], train=False)[0, ..., 0])
     nms = jax.jit(lambda root: nms_topk(root, capture, k=MAX_PROPOSALS, threshold=THRESHOLD))
     agg_cubes = jax.jit(lambda hm, cams, centers: jax.vmap(
-        lambda c: aggregate_views(hm, cams, cube, input_wh=INPUT_WH, center_mm=c))(centers))
+        lambda c: aggregate_views(hm, cams, cube, input_wh=INPUT_WH, center_mm=c,
+                                  channels_last=True))(centers))
 
-    def heads_fn(v, cubes, centers):  # cubes [K, J, X, Y, Z]
-        vol = head.apply(v, cubes.transpose(0, 2, 3, 4, 1), jnp.ones(MAX_PROPOSALS, bool),
+    def heads_fn(v, cubes, centers):  # cubes [K, X, Y, Z, J]
+        vol = head.apply(v, cubes, jnp.ones(MAX_PROPOSALS, bool),
                          train=False)  # [K, X, Y, Z, J]
         return jax.vmap(lambda x, c: soft_argmax(x.transpose(3, 0, 1, 2), cube, center_mm=c))(
             vol, centers)  # [K, J, 3]

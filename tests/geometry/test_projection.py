@@ -17,7 +17,8 @@ from vtp_jax.geometry.voxels import VoxelGrid
 
 # Jitted once per static configuration: op-by-op eager execution dominates test time.
 aggregate = jax.jit(aggregate_views,
-                    static_argnames=("grid", "input_wh", "align_corners", "stop_gradient"))
+                    static_argnames=("grid", "input_wh", "align_corners", "stop_gradient",
+                                     "channels_last"))
 
 SHELF_INPUT_WH = (800, 608)
 SHELF_HEATMAP_WH = (200, 152)
@@ -115,6 +116,10 @@ def test_matches_numpy_reference_on_shelf(shelf, getkey, align_corners):
     np.testing.assert_allclose(np.asarray(got), expected, atol=2e-4)
     # The grid spans the room: some voxels are seen by no camera, most by several.
     assert 0 < np.mean(expected == 0) < 0.5
+    last = aggregate(hm, stack_cameras(shelf), SHELF_SPACE, input_wh=SHELF_INPUT_WH,
+                     align_corners=align_corners, channels_last=True)
+    assert last.shape == (8, 8, 4, 2)
+    np.testing.assert_allclose(np.asarray(last), expected.transpose(1, 2, 3, 0), atol=2e-4)
 
 
 def test_align_corners_false_samples_at_shifted_pixel(shelf):

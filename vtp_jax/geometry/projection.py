@@ -108,7 +108,7 @@ def _sample_view(flat: jax.Array, camera: Camera, points_mm: jax.Array, *,
 def aggregate_views(heatmaps: jax.Array, cameras: Camera, grid: VoxelGrid, *,
                     input_wh: tuple[int, int], center_mm: jax.Array | None = None,
                     view_valid: jax.Array | None = None, align_corners: bool = True,
-                    stop_gradient: bool = False) -> jax.Array:
+                    stop_gradient: bool = False, channels_last: bool = False) -> jax.Array:
     """Projects multi-view 2D heatmaps into a voxel volume (VoxelPose ProjectLayer).
 
     Note: V = views, J = joints, H W = heatmap size, X Y Z = ``grid.shape``.
@@ -124,10 +124,15 @@ def aggregate_views(heatmaps: jax.Array, cameras: Camera, grid: VoxelGrid, *,
       align_corners: True samples at heatmap pixel u_hm (VoxelPose); False at
         u_hm * W / (W - 1) - 0.5 (what the released VTP effectively does).
       stop_gradient: block gradients into ``heatmaps`` (VTP's ``.detach()``).
+      channels_last: return [X, Y, Z, J], the layout the 3D networks take. Much faster
+        on CPU than transposing the [J, X, Y, Z] cube: fused into a transposed write,
+        XLA redoes the 4-corner gathers once per joint, with strided reads (80x80x20
+        Shelf frame: about 200 against 35 ms).
 
     Returns:
-      [J, X, Y, Z] cube in [0, 1]: per voxel the mean over the views in which it
-      projects inside the original image; 0 where no view sees it or the sum is NaN.
+      [J, X, Y, Z] (or [X, Y, Z, J]) cube in [0, 1]: per voxel the mean over the views
+      in which it projects inside the original image; 0 where no view sees it or the
+      sum is NaN.
 
     References: VoxelPose ``ProjectLayer`` / VTP; PROTOCOLS.md 1.4, 8 items 2-3.
     """
@@ -161,8 +166,15 @@ def aggregate_views(heatmaps: jax.Array, cameras: Camera, grid: VoxelGrid, *,
     # Select rather than multiply: a view that does not see a voxel contributes nothing,
     # not even a NaN (the reference multiplies, so a NaN sampled at a masked, e.g.
     # mirrored behind-camera, position would also zero the voxel there).
-    total = jnp.sum(jnp.where(mask[:, :, None], samples, 0.0), axis=0)  # [N, J]
-    count = jnp.sum(mask.astype(samples.dtype), axis=0)  # [N]
+    # The sums over views are written out: XLA's CPU backend hands jnp.sum over the
+    # leading view axis to a YNN reduction that took 225 of the 300 ms of an 80x80x20
+    # Shelf frame (5 views), against a few ms for the fused adds.
+    picked = jnp.where(mask[:, :, None], samples, 0.0)  # [V, N, J]
+    total = functools.reduce(jnp.add, [picked[i] for i in range(num_views)])  # [N, J]
+    count = functools.reduce(jnp.add, [mask[i].astype(samples.dtype)
+                                       for i in range(num_views)])  # [N]
     cube = total / (count[:, None] + COUNT_EPS)  # [N, J]
     cube = jnp.clip(jnp.where(jnp.isnan(cube), 0.0, cube), 0.0, 1.0)
+    if channels_last:
+        return cube.reshape(*grid.shape, num_joints)  # [X, Y, Z, J]
     return cube.T.reshape(num_joints, *grid.shape)  # [J, X, Y, Z]

@@ -63,8 +63,9 @@ class CuboidProposalNet(nn.Module):
         """Heatmaps [V, J, H, W] + V-stacked cameras -> ``CPNOutput``."""
         volume = aggregate_views(heatmaps, cameras, self.grid, input_wh=self.input_wh,
                                  view_valid=view_valid, align_corners=self.align_corners,
-                                 stop_gradient=self.stop_gradient)  # [J, X, Y, Z]
-        x = volume.transpose(1, 2, 3, 0)[None]  # [1, X, Y, Z, J]
+                                 stop_gradient=self.stop_gradient,
+                                 channels_last=True)  # [X, Y, Z, J]
+        x = volume[None]  # [1, X, Y, Z, J]
         root = V2VNet(1, self.widths, front_kernel=self.front_kernel,
                       bn_axis_name=self.bn_axis_name)(x, train=train)
         root_volume = root[0, ..., 0]  # [X, Y, Z]

@@ -142,9 +142,10 @@ class VTPNet(nn.Module):
             return aggregate_views(heatmaps, cameras, self.cube_grid, input_wh=self.input_wh,
                                    center_mm=center, view_valid=view_valid,
                                    align_corners=self.align_corners,
-                                   stop_gradient=self.stop_gradient)  # [J, X, Y, Z]
+                                   stop_gradient=self.stop_gradient,
+                                   channels_last=True)  # [X, Y, Z, J]
 
-        cubes = jax.vmap(cube)(centers).transpose(0, 2, 3, 4, 1)  # [K, X, Y, Z, J]
+        cubes = jax.vmap(cube)(centers)  # [K, X, Y, Z, J]
         mask5 = valid[:, None, None, None, None]
         cubes = jnp.where(mask5, cubes, 0.0)  # the reference leaves invalid cubes at zero
         volumes = self.head(cubes, valid, train=train)  # [K, X, Y, Z, J]
