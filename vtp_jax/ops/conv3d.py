@@ -105,6 +105,13 @@ def _pads(lhs, rhs, padding) -> tuple[tuple[int, int], ...]:
     return tuple(tuple(int(v) for v in p) for p in padding)
 
 
+def _out_extent(lhs, rhs, pads) -> tuple[int, int, int]:
+    """Output (X', Y', Z') of the stride-1 conv of lhs [B, X, Y, Z, C] with rhs [kx, ky,
+    kz, C, O] under explicit ``pads``."""
+    return tuple(n + lo + hi - k + 1 for n, (lo, hi), k in
+                 zip(lhs.shape[1:4], pads, rhs.shape[:3]))
+
+
 def _unfold_conv(lhs, rhs, pads, precision=None, preferred_element_type=None):
     """The 3D conv as one 2D conv over an x- or z-unfolded input (see the module doc).
 
@@ -147,8 +154,7 @@ def _output_products_conv(lhs, rhs, pads, precision=None, preferred_element_type
     """
     b, x, y, z, c = lhs.shape
     kx, ky, kz, _, o = rhs.shape
-    x_out, y_out, z_out = (n + lo + hi - k + 1 for n, (lo, hi), k in
-                           zip((x, y, z), pads, (kx, ky, kz)))
+    x_out, y_out, z_out = _out_extent(lhs, rhs, pads)
     per_tap = jnp.dot(lhs.reshape(-1, c), _tap_major(rhs), precision=precision,
                       preferred_element_type=preferred_element_type)
     per_tap = jnp.pad(per_tap.reshape(b, x, y, z, kx * ky * kz, o),
@@ -353,8 +359,7 @@ def conv3d_matmuls(lhs, rhs, padding="SAME", *, dtype: str = "bfloat16"):
                          f"have C = {c} (lhs channels), got rhs {rhs.shape}")
     padding = _pads(lhs, rhs, padding)
     padded = jnp.pad(lhs, ((0, 0), *padding, (0, 0)))
-    x_out, y_out, z_out = (n + lo + hi - k + 1 for n, (lo, hi), k in
-                           zip((x, y, z), padding, (kx, ky, kz)))
+    x_out, y_out, z_out = _out_extent(lhs, rhs, padding)
     # (ky, kz, C) channel order to match rhs[i].reshape(ky * kz * C, O)
     unfolded = jnp.concatenate([padded[:, :, j:j + y_out, l:l + z_out]
                                 for j in range(ky) for l in range(kz)], axis=-1)
