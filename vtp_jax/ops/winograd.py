@@ -1,7 +1,8 @@
 """3x3x3 stride-1 'same' convolution by Winograd's minimal filtering F(2x2x2, 3x3x3).
 
-Why: a direct 3x3x3 conv costs 27 multiply-adds per output and input channel pair; in
-the Winograd domain a 2x2x2 output tile needs 64 (one 4x4x4 input tile), 3.4x fewer.
+Why: a direct 3x3x3 conv costs 27 multiply-adds per output voxel and channel pair; in
+the Winograd domain a 2x2x2 tile of 8 outputs needs 64 (one per point of its 4x4x4
+input tile), 8 per output, 3.4x fewer.
 On CPU that turns the VTP conv branch's 128 -> 256 conv at 30^3 (42 % of the released
 head's FLOPs) and the V2V convs into smaller matrix products (Lavin & Gray 2016, "Fast
 Algorithms for Convolutional Neural Networks"; the 3D form is the 1D transforms applied
@@ -35,7 +36,8 @@ import numpy as np
 from jax import lax
 
 
-# F(2, 3): rows of B^T (input), G (kernel), A^T (output).
+# F(2, 3): B^T (input), G (kernel), A^T (output). The input and output transforms are
+# written out as adds in _input_transform / _output_transform; these are their matrices.
 B_T = np.array([[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]], np.float32)
 G = np.array([[1, 0, 0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0, 0, 1]], np.float32)
 A_T = np.array([[1, 1, 1, 0], [0, 1, -1, -1]], np.float32)
