@@ -102,6 +102,20 @@ def torch_matmul_flops(*, runs: int = 3, n: int = MATMUL_N) -> float:
     return 2.0 * n**3 / median(time_runs(fn, runs=runs, warmup=1))
 
 
+def add_no_winograd_flag(parser) -> None:
+    """``--no-winograd``: the JAX convolutions without Winograd (the before/after of
+    ``vtp_jax/ops/winograd.py``); ``apply_no_winograd(args)`` after parsing."""
+    parser.add_argument("--no-winograd", action="store_true",
+                        help="JAX convolutions without Winograd (vtp_jax/ops/winograd.py)")
+
+
+def apply_no_winograd(args) -> None:
+    if args.no_winograd:
+        from vtp_jax.ops import conv3d
+
+        conv3d.WINOGRAD_MIN_CHANNELS = 10 ** 9  # no conv has this many channels
+
+
 def load_average() -> str:
     """The 1/5/15-minute load averages, as ``uptime`` prints them."""
     try:

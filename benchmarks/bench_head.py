@@ -251,15 +251,10 @@ def main():
     parser.add_argument("--matmul-dtype", choices=("float32", "bfloat16"), default="float32",
                         help="JAX head's Dense products (VTPHead.matmul_dtype); torch stays "
                              "float32")
-    parser.add_argument("--no-winograd", action="store_true",
-                        help="JAX convolutions without Winograd (the before/after of "
-                             "vtp_jax/ops/winograd.py)")
+    _timing.add_no_winograd_flag(parser)
     parser.add_argument("--json", type=pathlib.Path, default=None)
     args = parser.parse_args()
-    if args.no_winograd:
-        from vtp_jax.ops import conv3d
-
-        conv3d.WINOGRAD_MIN_CHANNELS = 10 ** 9
+    _timing.apply_no_winograd(args)
     if args.runs < 1 or args.batch < 1:
         parser.error("--runs and --batch must be >= 1")
 

@@ -185,15 +185,10 @@ def main():
     parser.add_argument("--runs", type=int, default=5)
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--torch-threads", type=int, default=2)
-    parser.add_argument("--no-winograd", action="store_true",
-                        help="JAX convolutions without Winograd (the before/after of "
-                             "vtp_jax/ops/winograd.py)")
+    _timing.add_no_winograd_flag(parser)
     parser.add_argument("--json", type=pathlib.Path, default=None)
     args = parser.parse_args()
-    if args.no_winograd:
-        from vtp_jax.ops import conv3d
-
-        conv3d.WINOGRAD_MIN_CHANNELS = 10 ** 9
+    _timing.apply_no_winograd(args)
     presets = list(args.preset) + (["paper"] if args.big and "paper" not in args.preset else [])
     if args.framework != "jax":
         import torch

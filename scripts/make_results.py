@@ -206,8 +206,8 @@ def _ablation_table(path: pathlib.Path, title: str = "Ablations") -> list[str]:
 
         lines += ["", f"VTP head against the PRN baseline at this budget: PCP {mean_pcp('both'):.1f} "
                   f"vs {mean_pcp('prn'):.1f}, with {params('both')} against {params('prn')} "
-                  f"head parameters and {mean_rate('both'):.2f} against {mean_rate('prn'):.2f} train "
-                  "steps/s on this CPU."]
+                  f"head parameters and {mean_rate('both'):.2f} against "
+                  f"{mean_rate('prn'):.2f} train steps/s on this CPU."]
         if "emb128" in by_variant:
             lines[-1] += (f" The same VTP head with embedding 128 ({params('emb128')} "
                           f"parameters) reaches {mean_pcp('emb128'):.1f}.")

@@ -59,7 +59,8 @@ def test_float32_mode_is_the_exact_product_with_autodiff(operands):
     with jax.enable_x64(True):
         rng = np.random.default_rng(0)
         x64, w64 = jnp.asarray(rng.normal(size=(5, 6))), jnp.asarray(rng.normal(size=(6, 4)))
-        check_grads(jax.jit(lambda x, w: mm.matmul(x, w)), (x64, w64), order=2, atol=1e-6, rtol=1e-6)
+        check_grads(jax.jit(lambda x, w: mm.matmul(x, w)), (x64, w64), order=2, atol=1e-6,
+                    rtol=1e-6)
 
 
 def test_vmap_equals_loop(operands):

@@ -127,7 +127,7 @@ def aggregate_views(heatmaps: jax.Array, cameras: Camera, grid: VoxelGrid, *,
       channels_last: return [X, Y, Z, J], the layout the 3D networks take. Much faster
         on CPU than transposing the [J, X, Y, Z] cube: fused into a transposed write,
         XLA redoes the 4-corner gathers once per joint, with strided reads (80x80x20
-        Shelf frame: about 200 against 35 ms).
+        grid, 5 Shelf views: 242 against 60 ms on a 2-core CPU).
 
     Returns:
       [J, X, Y, Z] (or [X, Y, Z, J]) cube in [0, 1]: per voxel the mean over the views

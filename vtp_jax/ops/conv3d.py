@@ -30,14 +30,14 @@ custom backward is two products with an input-side unfold of the thin gradient:
 fwd + bwd of 512 -> 17 at 30^3 2035 -> 768 ms, 128 -> 17 at 16^3 62 -> 47 ms.
 
 3x3x3 'SAME' convolutions of at least 16 channels in and out on volumes of at least 16^3
-voxels (V2V's, the VTP conv branch's) run in the Winograd domain instead (``vtp_jax.ops.winograd``: 3.4x fewer
-multiplies, its own backward; ``WINOGRAD_MIN_CHANNELS``).
+voxels (V2V's, the VTP conv branch's) run in the Winograd domain instead
+(``vtp_jax.ops.winograd``: 3.4x fewer multiplies, its own backward;
+``WINOGRAD_MIN_CHANNELS``, ``WINOGRAD_MIN_VOXELS``).
 
 The result is the same convolution (same kernel layout and values): only the order of
 the floating-point sums (and, for Winograd, float32 round-off) differs. Only the case
 the models use is rewritten (NDHWC / DHWIO, stride 1, no dilation, one feature group);
-anything else falls through to
-``lax.conv_general_dilated``. The custom backward supports reverse mode at any order
+anything else falls through to ``lax.conv_general_dilated``. The custom backward supports reverse mode at any order
 (``grad`` of ``grad``) but not forward mode (``jvp``); ``conv_general_dilated_autodiff``
 is the same forward with autodiff's backward, for forward-mode users.
 """
@@ -112,6 +112,12 @@ def _out_extent(lhs, rhs, pads) -> tuple[int, int, int]:
                  zip(lhs.shape[1:4], pads, rhs.shape[:3]))
 
 
+def _x_taps(padded, kx: int, x_out: int):
+    """The x-unfold [B, X', Y, Z, kx*C] of an x-padded [B, X, Y, Z, C]: tap i of the x
+    window on channels in (kx, C) order."""
+    return jnp.concatenate([padded[:, i:i + x_out] for i in range(kx)], axis=-1)
+
+
 def _unfold_conv(lhs, rhs, pads, precision=None, preferred_element_type=None):
     """The 3D conv as one 2D conv over an x- or z-unfolded input (see the module doc).
 
@@ -123,6 +129,7 @@ def _unfold_conv(lhs, rhs, pads, precision=None, preferred_element_type=None):
     """
     b, x, y, z, c = lhs.shape
     kx, ky, kz, _, o = rhs.shape
+    x_out, _, z_out = _out_extent(lhs, rhs, pads)
     conv2d = functools.partial(lax.conv_general_dilated, window_strides=(1, 1),
                                dimension_numbers=("NHWC", "HWIO", "NHWC"),
                                precision=precision,
@@ -130,7 +137,6 @@ def _unfold_conv(lhs, rhs, pads, precision=None, preferred_element_type=None):
     if kx >= Z_UNFOLD_MIN_KERNEL:
         px, py, (z_lo, z_hi) = pads
         padded = jnp.pad(lhs, ((0, 0), (0, 0), (0, 0), (z_lo, z_hi), (0, 0)))
-        z_out = z + z_lo + z_hi - kz + 1
         # Tap l of the z window, on channels in (kz, C) order: rhs.reshape(kx, ky, kz*C, O).
         cols = jnp.concatenate([padded[:, :, :, l:l + z_out] for l in range(kz)], axis=-1)
         cols = cols.transpose(0, 3, 1, 2, 4).reshape(b * z_out, x, y, kz * c)
@@ -138,10 +144,8 @@ def _unfold_conv(lhs, rhs, pads, precision=None, preferred_element_type=None):
         return out.reshape(b, z_out, *out.shape[1:3], o).transpose(0, 2, 3, 1, 4)
     (x_lo, x_hi), py, pz = pads
     padded = jnp.pad(lhs, ((0, 0), (x_lo, x_hi), (0, 0), (0, 0), (0, 0)))
-    x_out = x + x_lo + x_hi - kx + 1
-    # Tap i of the x window, on channels in (kx, C) order to match the kernel below.
-    cols = jnp.concatenate([padded[:, i:i + x_out] for i in range(kx)], axis=-1)
-    cols = cols.reshape(b * x_out, y, z, kx * c)  # [B*X', Y, Z, kx*C]
+    # (kx, C) channel order to match the kernel below.
+    cols = _x_taps(padded, kx, x_out).reshape(b * x_out, y, z, kx * c)  # [B*X', Y, Z, kx*C]
     kernel = rhs.transpose(1, 2, 0, 3, 4).reshape(ky, kz, kx * c, o)  # [ky, kz, kx*C, O]
     out = conv2d(cols, kernel, padding=(py, pz))  # [B*X', Y', Z', O]
     return out.reshape(b, x_out, *out.shape[1:3], o)
@@ -238,8 +242,7 @@ def _kernel_grad_products(lhs, g, rhs_shape, pads):
     """
     kx, ky, kz, c, o = rhs_shape
     _, x_out, y_out, z_out, _ = g.shape
-    padded = jnp.pad(lhs, ((0, 0), *pads, (0, 0)))
-    cols = jnp.concatenate([padded[:, i:i + x_out] for i in range(kx)], axis=-1)
+    cols = _x_taps(jnp.pad(lhs, ((0, 0), *pads, (0, 0))), kx, x_out)
     rows_g = g.reshape(-1, o)  # [N, O]
     blocks = [jnp.dot(cols[:, :, j:j + y_out, k:k + z_out].reshape(-1, kx * c).T, rows_g)
               for j in range(ky) for k in range(kz)]  # each [kx*C, O]
