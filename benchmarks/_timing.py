@@ -103,17 +103,22 @@ def torch_matmul_flops(*, runs: int = 3, n: int = MATMUL_N) -> float:
 
 
 def add_no_winograd_flag(parser) -> None:
-    """``--no-winograd``: the JAX convolutions without Winograd (the before/after of
-    ``vtp_jax/ops/winograd.py``); ``apply_no_winograd(args)`` after parsing."""
+    """``--no-winograd`` (the JAX convolutions without Winograd) and ``--winograd-f2``
+    (Winograd tiles of 2 on every axis, no F(4, 3)): the before/afters of
+    ``vtp_jax/ops/winograd.py``; ``apply_no_winograd(args)`` after parsing."""
     parser.add_argument("--no-winograd", action="store_true",
                         help="JAX convolutions without Winograd (vtp_jax/ops/winograd.py)")
+    parser.add_argument("--winograd-f2", action="store_true",
+                        help="Winograd F(2x2x2, 3x3x3) only (no tiles of 4)")
 
 
 def apply_no_winograd(args) -> None:
-    if args.no_winograd:
-        from vtp_jax.ops import conv3d
+    from vtp_jax.ops import conv3d
 
+    if args.no_winograd:
         conv3d.WINOGRAD_MIN_CHANNELS = 10 ** 9  # no conv has this many channels
+    if args.winograd_f2:
+        conv3d.WINOGRAD_TILE4_MAX_PAD = 0.0
 
 
 def load_average() -> str:

@@ -8,8 +8,9 @@ Per shape (the V2V CPN's and the VTP heads' convolutions, batch 1, "SAME" paddin
 with respect to both the input and the kernel. Columns: ``vtp_jax.ops.conv3d`` as the
 models use it (``conv_general_dilated``: unfold + custom backward / output-side
 products), the same forward with autodiff's backward (``conv_general_dilated_autodiff``),
-XLA's own 3D convolution (``lax.conv_general_dilated``), Winograd F(2x2x2, 3x3x3)
-(``vtp_jax.ops.winograd.conv3x3``, k3 only) and, with ``--torch``, eager
+XLA's own 3D convolution (``lax.conv_general_dilated``), Winograd F(2x2x2, 3x3x3) and
+F(4x4x4, 3x3x3) on every axis (``vtp_jax.ops.winograd.conv3x3``, k3 only; the
+``vtp_jax`` column picks the tile per axis) and, with ``--torch``, eager
 ``torch.nn.Conv3d`` (2 threads). Medians of ``--runs`` after one warm-up call.
 """
 
@@ -49,8 +50,9 @@ JAX_PATHS = {
     "vtp_jax": conv3d.conv_general_dilated,
     "autodiff": conv3d.conv_general_dilated_autodiff,
     "xla3d": lax.conv_general_dilated,
-    # Winograd F(2x2x2, 3x3x3) with its own backward, whatever the dispatch thresholds.
-    "winograd": lambda x, w, *args, **kwargs: winograd.conv3x3(x, w),
+    # Winograd with its own backward, whatever the dispatch thresholds.
+    "winograd_f2": lambda x, w, *args, **kwargs: winograd.conv3x3(x, w, 2),
+    "winograd_f4": lambda x, w, *args, **kwargs: winograd.conv3x3(x, w, 4),
 }
 
 
@@ -64,7 +66,7 @@ def bench_jax(spatial, c, o, k, runs):
     w = jax.random.normal(key_w, (k, k, k, c, o)) * 0.1
     out = {}
     for name, conv in JAX_PATHS.items():
-        if name == "winograd" and k != 3:
+        if name.startswith("winograd") and k != 3:
             continue
 
         def f(x, w, conv=conv):

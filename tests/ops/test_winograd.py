@@ -1,6 +1,7 @@
-"""Winograd F(2x2x2, 3x3x3) equals lax.conv_general_dilated ('SAME', 3x3x3): values and
-both gradients on odd and even volumes, whole-batch and slab by slab, under jit and
-vmap, and check_grads to second order in float64."""
+"""Winograd F(m x m x m, 3x3x3) (m = 2, 4, and mixed per axis) equals
+lax.conv_general_dilated ('SAME', 3x3x3): values and both gradients on odd and even
+volumes, whole-batch and slab by slab, under jit and vmap, and check_grads to second
+order in float64."""
 
 import jax
 import jax.numpy as jnp
@@ -20,19 +21,29 @@ def _reference(x, w):
                                     precision=lax.Precision.HIGHEST)
 
 
-def test_transform_matrices_give_the_1d_correlation():
-    """A^T [(G g) * (B^T d)] are the two outputs of sum_k g_k d_{i+k} (numpy)."""
+@pytest.mark.parametrize("tile", [2, 4])
+def test_transform_matrices_give_the_1d_correlation(tile):
+    """A^T [(G g) * (B^T d)] are the m outputs of sum_k g_k d_{i+k} (numpy)."""
+    f = winograd.TRANSFORMS[tile]
+    assert f.tile == tile and f.b_t.shape == (tile + 2, tile + 2)
+    assert f.g.shape == (tile + 2, 3) and f.a_t.shape == (tile, tile + 2)
     rng = np.random.default_rng(0)
-    d, g = rng.normal(size=4), rng.normal(size=3)
-    want = np.correlate(d, g, mode="valid")
-    np.testing.assert_allclose(winograd.A_T @ ((winograd.G @ g) * (winograd.B_T @ d)), want,
-                               rtol=1e-6)
+    for _ in range(5):
+        d, g = rng.normal(size=tile + 2), rng.normal(size=3)
+        want = np.correlate(d, g, mode="valid")
+        got = f.a_t.astype(np.float64) @ ((f.g.astype(np.float64) @ g) * (f.b_t @ d))
+        np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6)
 
 
+# Round-off relative to the largest value: F(2) holds only 0, +-1, +-1/2; F(4) up to 8.
+ATOL = {2: 2e-6, 4: 5e-5, (4, 2, 4): 5e-5}
+
+
+@pytest.mark.parametrize("tiles", [2, 4, (4, 2, 4)])
 @pytest.mark.parametrize("slab_bytes", [None, 1])
 @pytest.mark.parametrize("shape,c,o", [((1, 4, 4, 4), 2, 3), ((2, 5, 3, 7), 3, 2),
                                        ((1, 1, 1, 1), 2, 2), ((3, 9, 6, 5), 4, 6)])
-def test_values_and_grads_match_lax(getkey, monkeypatch, slab_bytes, shape, c, o):
+def test_values_and_grads_match_lax(getkey, monkeypatch, tiles, slab_bytes, shape, c, o):
     if slab_bytes is not None:  # one batch element and one x-tile per lax.map step
         monkeypatch.setattr(winograd, "SLAB_BYTES", slab_bytes)
     x = jax.random.normal(getkey(), shape + (c,))
@@ -43,37 +54,63 @@ def test_values_and_grads_match_lax(getkey, monkeypatch, slab_bytes, shape, c, o
         out, pullback = jax.vjp(conv, x, w)
         return (out, *pullback(cot))
 
-    got = jax.jit(lambda: vjp(winograd.conv3x3))()
+    got = jax.jit(lambda: vjp(lambda a, b: winograd.conv3x3(a, b, tiles)))()
     want = vjp(_reference)
     for a, b, name in zip(got, want, ("output", "d_lhs", "d_rhs")):
         scale = float(jnp.max(jnp.abs(b)))
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4,
-                                   atol=2e-6 * scale, err_msg=name)
+                                   atol=ATOL[tiles] * scale, err_msg=name)
 
 
-def test_slab_plan_bounds_the_transformed_tiles(monkeypatch):
-    whole = winograd._plan((2, 80, 80, 20, 32), 64)
-    assert (whole.per_item, whole.sx, whole.slabs, len(whole.starts)) == (2, 40, 1, 1)
-    per_x_tile = 64 * 40 * 10 * 64 * 4  # bytes of one x-tile of the 80x80x20 volume
+@pytest.mark.parametrize("tiles", [(2, 2, 2), (4, 4, 2)])
+def test_slab_plan_bounds_the_transformed_tiles(monkeypatch, tiles):
+    fs = tuple(winograd.TRANSFORMS[t] for t in tiles)
+    tx, ty, tz = (n // t for n, t in zip((80, 80, 20), tiles))
+    whole = winograd._plan((2, 80, 80, 20, 32), 64, 4, fs)
+    assert (whole.per_item, whole.sx, whole.slabs, len(whole.starts)) == (2, tx, 1, 1)
+    assert whole.extent == (80, 80, 20)
+    points = np.prod([t + 2 for t in tiles])
+    per_x_tile = points * ty * tz * 64 * 4  # bytes of one x-tile of the 80x80x20 volume
     monkeypatch.setattr(winograd, "SLAB_BYTES", 8 * per_x_tile)
-    plan = winograd._plan((2, 80, 80, 20, 32), 64)
-    assert plan.per_item == 1 and plan.sx <= 8 and plan.sx * plan.slabs >= 40
-    assert plan.starts.tolist() == [[b, 2 * plan.sx * s] for b in range(2)
+    plan = winograd._plan((2, 80, 80, 20, 32), 64, 4, fs)
+    assert plan.per_item == 1 and plan.sx <= 8 and plan.sx * plan.slabs >= tx
+    assert plan.starts.tolist() == [[b, tiles[0] * plan.sx * s] for b in range(2)
                                     for s in range(plan.slabs)]
+    # float64 tiles take twice the bytes: twice the slabs.
+    assert winograd._plan((2, 80, 80, 20, 32), 64, 8, fs).slabs >= 2 * plan.slabs - 1
 
 
-def test_jit_vmap_and_float64_grads(getkey):
+def test_tiles_for_pads_each_axis_little():
+    # 80, 20, 16, 32: multiples of 4; 30 -> 32 (1.07x its tiling in 2s); 10 -> 12 (1.2x),
+    # 5 -> 8 (1.33x) and 9 -> 12 (1.2x) keep tiles of 2.
+    assert winograd.tiles_for((1, 80, 80, 20, 8), 1.1) == (4, 4, 4)
+    assert winograd.tiles_for((1, 30, 10, 5, 8), 1.1) == (4, 2, 2)
+    assert winograd.tiles_for((1, 9, 16, 7, 8), 1.1) == (2, 4, 4)
+    assert winograd.tiles_for((1, 80, 80, 20, 8), 0) == (2, 2, 2)
+
+
+@pytest.mark.parametrize("tiles", [3, (2, 4), (2, 2, 8)])
+def test_bad_tiles_are_refused(tiles):
+    x, w = jnp.zeros((1, 4, 4, 4, 2)), jnp.zeros((3, 3, 3, 2, 2))
+    with pytest.raises(ValueError, match=r"winograd.py.*tiles must be one of \[2, 4\]"):
+        winograd.conv3x3(x, w, tiles)
+
+
+@pytest.mark.parametrize("tiles", [2, (4, 2, 4)])
+def test_jit_vmap_and_float64_grads(getkey, tiles):
     x = jax.random.normal(getkey(), (2, 1, 4, 3, 5, 2))
     w = jax.random.normal(getkey(), (3, 3, 3, 2, 3))
-    batched = jax.jit(jax.vmap(winograd.conv3x3, in_axes=(0, None)))(x, w)
+    conv = lambda a, b: winograd.conv3x3(a, b, tiles)  # noqa: E731
+    batched = jax.jit(jax.vmap(conv, in_axes=(0, None)))(x, w)
     for i in range(2):
-        np.testing.assert_allclose(np.asarray(batched[i]), np.asarray(_reference(x[i], w)),
-                                   rtol=1e-4, atol=1e-5)
+        want = _reference(x[i], w)
+        np.testing.assert_allclose(np.asarray(batched[i]), np.asarray(want), rtol=1e-4,
+                                   atol=ATOL[tiles] * float(jnp.max(jnp.abs(want))))
     with jax.enable_x64(True):
         args = (x[0].astype(jnp.float64), w.astype(jnp.float64))
-        assert winograd.conv3x3(*args).dtype == jnp.float64
+        assert conv(*args).dtype == jnp.float64
         # Reverse mode at any order (the backward is itself a Winograd conv).
-        check_grads(jax.jit(winograd.conv3x3), args, order=2, modes=("rev",))
+        check_grads(jax.jit(conv), args, order=2, modes=("rev",))
 
 
 def test_applies_only_to_3x3x3_same():

@@ -31,8 +31,9 @@ fwd + bwd of 512 -> 17 at 30^3 2035 -> 768 ms, 128 -> 17 at 16^3 62 -> 47 ms.
 
 3x3x3 'SAME' convolutions of at least 16 channels in and out on volumes of at least 16^3
 voxels (V2V's, the VTP conv branch's) run in the Winograd domain instead
-(``vtp_jax.ops.winograd``: 3.4x fewer multiplies, its own backward;
-``WINOGRAD_MIN_CHANNELS``, ``WINOGRAD_MIN_VOXELS``).
+(``vtp_jax.ops.winograd``: F(4x4x4, 3x3x3), 8x fewer multiplies, where tiling the
+volume in 4s pads it little, else F(2x2x2, 3x3x3), 3.4x fewer; its own backward;
+``WINOGRAD_MIN_CHANNELS``, ``WINOGRAD_MIN_VOXELS``, ``WINOGRAD_TILE4_MAX_PAD``).
 
 The result is the same convolution (same kernel layout and values): only the order of
 the floating-point sums (and, for Winograd, float32 round-off) differs. Only the case
@@ -78,6 +79,11 @@ WINOGRAD_MIN_CHANNELS = 16
 # 6.1 ms, train step 12.4 -> 17.2 ms with Winograd; cpu-small, 16^3: 67.7 -> 62.8 and
 # 240 -> 221 ms).
 WINOGRAD_MIN_VOXELS = 16 ** 3
+# Per axis, Winograd tiles of 4 outputs (F(4, 3)) where tiling that axis in 4s pads it to
+# at most this many times its tiling in 2s, else tiles of 2 (F(2, 3)); 0 keeps F(2) on
+# every axis (round-off ~5e-7 of the largest output, against ~3e-5 with F(4) on all
+# three). Timings in benchmarks/RESULTS.md "session 7".
+WINOGRAD_TILE4_MAX_PAD = 1.1
 
 
 def _is_ndhwc(dimension_numbers) -> bool:
@@ -301,7 +307,7 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
     products = _use_output_products(rhs.shape)
     if (custom_backward and not products
             and _use_winograd(lhs, rhs, pads, preferred_element_type)):
-        return winograd.conv3x3(lhs, rhs)
+        return winograd.conv3x3(lhs, rhs, winograd.tiles_for(lhs.shape, WINOGRAD_TILE4_MAX_PAD))
     if custom_backward:
         fn = _output_products if products else _conv
     else:

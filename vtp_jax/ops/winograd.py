@@ -1,24 +1,29 @@
-"""3x3x3 stride-1 'same' convolution by Winograd's minimal filtering F(2x2x2, 3x3x3).
+"""3x3x3 stride-1 'same' convolution by Winograd's minimal filtering F(m x m x m, 3x3x3),
+with output tiles of m = 2 or 4 voxels per axis.
 
 Why: a direct 3x3x3 conv costs 27 multiply-adds per output voxel and channel pair; in
-the Winograd domain a 2x2x2 tile of 8 outputs needs 64 (one per point of its 4x4x4
-input tile), 8 per output, 3.4x fewer.
-On CPU that turns the VTP conv branch's 128 -> 256 conv at 30^3 (42 % of the released
-head's FLOPs) and the V2V convs into smaller matrix products (Lavin & Gray 2016, "Fast
-Algorithms for Convolutional Neural Networks"; the 3D form is the 1D transforms applied
-along x, y and z).
+the Winograd domain an m x m x m output tile needs one per point of its (m+2)^3 input
+tile: F(2x2x2, 3x3x3) 64 per 8 outputs (8 per output, 3.4x fewer), F(4x4x4, 3x3x3) 216
+per 64 (3.4 per output, 8x fewer). On CPU that turns the VTP conv branch's 128 -> 256
+conv at 30^3 (42 % of the released head's FLOPs) and the V2V convs into smaller matrix
+products (Lavin & Gray 2016, "Fast Algorithms for Convolutional Neural Networks"; the
+3D form is the 1D transforms applied along x, y and z).
 
-In 1D, for a length-4 input tile d and a 3-tap kernel g, the two outputs of the
-correlation y_i = sum_k g_k d_{i+k} are ``A^T [(G g) * (B^T d)]`` with the matrices
-below. In 3D, with V = B^T d B (per axis) the transformed input tile [4, 4, 4, C] and
-U = G g G^T the transformed kernel [4, 4, 4, C, O], every one of the 64 tile positions
-is one matrix product M[a] = V[a] U[a] over the channels, and the output tile is
-A^T M A. Round-off stays at the float32 level (~5e-7 relative to the largest output on
-random data: F(2, 3)'s matrices hold only 0, +-1 and +-1/2).
+In 1D, for a length-(m+2) input tile d and a 3-tap kernel g, the m outputs of the
+correlation y_i = sum_k g_k d_{i+k} are ``A^T [(G g) * (B^T d)]`` with the matrices of
+``F2`` and ``F4``. In 3D, with V = B^T d B (per axis) the transformed input tile
+[(m+2)^3, C] and U = G g G^T the transformed kernel [(m+2)^3, C, O], every tile
+position is one matrix product M[a] = V[a] U[a] over the channels, and the output tile
+is A^T M A.
 
-Memory: the transformed tiles are 8x the input and 8x the output. Up to ``SLAB_BYTES``
-of them the whole batch runs at once; beyond, a ``lax.map`` runs one batch element (or
-x-slab of one) at a time.
+Round-off (float32, random data, largest error relative to the largest output): F(2, 3)
+~5e-7 (its matrices hold only 0, +-1 and +-1/2), F(4, 3) ~3e-5 (interpolation points 0,
++-1, +-2: entries up to 8 and 1/24). Which tile a volume gets is the caller's choice
+(``vtp_jax.ops.conv3d``: 4 where tiling in 4s pads little, ``WINOGRAD_TILE4_MAX_PAD``).
+
+Memory: the transformed tiles are (m+2)^3 / m^3 times the input and the output (8x for
+m = 2, 3.4x for m = 4). Up to ``SLAB_BYTES`` of them the whole batch runs at once;
+beyond, a ``lax.map`` runs one batch element (or x-slab of one) at a time.
 
 Backward (``custom_vjp``): the input gradient is the same Winograd conv of the output
 gradient with the flipped, transposed kernel; the kernel gradient is also taken in the
@@ -28,6 +33,7 @@ dW = G^T dU G. Reverse mode at any order (the backward is itself differentiable)
 forward mode (use ``vtp_jax.ops.conv3d.conv_general_dilated_autodiff`` for ``jvp``).
 """
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -36,179 +42,239 @@ import numpy as np
 from jax import lax
 
 
-# F(2, 3): B^T (input), G (kernel), A^T (output). The input and output transforms are
-# written out as adds in _input_transform / _output_transform; these are their matrices.
-B_T = np.array([[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]], np.float32)
-G = np.array([[1, 0, 0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0, 0, 1]], np.float32)
-A_T = np.array([[1, 1, 1, 0], [0, 1, -1, -1]], np.float32)
-TILE = 2  # outputs per tile and axis
+class Transform(NamedTuple):
+    """F(m, 3): B^T [m+2, m+2] (input), G [m+2, 3] (kernel), A^T [m, m+2] (output)."""
+
+    tile: int  # m, outputs per tile and axis
+    b_t: np.ndarray
+    g: np.ndarray
+    a_t: np.ndarray
+
+    @property
+    def size(self) -> int:
+        """Input tile length, m + 2."""
+        return self.tile + 2
+
+
+F2 = Transform(
+    2,
+    np.array([[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]], np.float32),
+    np.array([[1, 0, 0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0, 0, 1]], np.float32),
+    np.array([[1, 1, 1, 0], [0, 1, -1, -1]], np.float32))
+F4 = Transform(
+    4,
+    np.array([[4, 0, -5, 0, 1, 0], [0, -4, -4, 1, 1, 0], [0, 4, -4, -1, 1, 0],
+              [0, -2, -1, 2, 1, 0], [0, 2, -1, -2, 1, 0], [0, 4, 0, -5, 0, 1]], np.float32),
+    np.array([[1 / 4, 0, 0], [-1 / 6, -1 / 6, -1 / 6], [-1 / 6, 1 / 6, -1 / 6],
+              [1 / 24, 1 / 12, 1 / 6], [1 / 24, -1 / 12, 1 / 6], [0, 0, 1]], np.float32),
+    np.array([[1, 1, 1, 1, 1, 0], [0, 1, -1, 2, -2, 0], [0, 1, 1, 4, 4, 0],
+              [0, 1, -1, 8, -8, 1]], np.float32))
+TRANSFORMS = {2: F2, 4: F4}
 # Bytes of transformed input plus products per item. Cache-sized slabs (1-64 MiB) ran
-# slower than whole volumes on the 2-core AMD EPYC (32 -> 32 at 80x80x20, fwd + bwd:
-# 975 ms in 1 MiB slabs, 611 ms whole), so slabs only bound the memory of big batches.
+# slower than whole volumes on the 2-core AMD EPYC (F(2): 32 -> 32 at 80x80x20, fwd +
+# bwd: 975 ms in 1 MiB slabs, 611 ms whole), so slabs only bound the memory of big
+# batches.
 SLAB_BYTES = 2 ** 30
 
 
-def _tiles(n: int) -> int:
-    return -(-n // TILE)
+def _combine(matrix: np.ndarray, parts):
+    """``stack_r sum_p matrix[r, p] parts[p]``, written out as adds (no multiply for
+    +-1, nothing for 0), which XLA fuses into one pass over the parts."""
+    rows = []
+    for weights in matrix:
+        acc = None
+        for part, w in zip(parts, weights.tolist()):
+            if w == 0:
+                continue
+            term = part if w == 1 else -part if w == -1 else part * w
+            acc = term if acc is None else acc + term
+        rows.append(acc)
+    return jnp.stack(rows)
 
 
-def _input_transform(slab):
-    """B^T along x, y and z of a padded slab [N, 2tx+2, 2ty+2, 2tz+2, C] -> [4, 4, 4,
-    N, tx, ty, tz, C] (tile positions in x, y, z order)."""
+def _input_transform(slab, fs):
+    """B^T along x, y and z of a padded slab [N, mx tx + 2, my ty + 2, mz tz + 2, C] ->
+    [ax, ay, az, N, tx, ty, tz, C] (a = m + 2 per axis, tile positions in x, y, z
+    order); ``fs`` the (x, y, z) transforms."""
     # z first: each stack puts its new axis in front, so the axis to transform next is
     # always at position 3 and x ends up leading.
-    for _ in range(3):
-        t = (slab.shape[3] - 2) // TILE
-        d = [lax.slice_in_dim(slab, p, p + TILE * t - 1, stride=TILE, axis=3)
-             for p in range(4)]
-        slab = jnp.stack([d[0] - d[2], d[1] + d[2], d[2] - d[1], d[1] - d[3]])
+    for f in reversed(fs):
+        t = (slab.shape[3] - 2) // f.tile
+        d = [lax.slice_in_dim(slab, p, p + f.tile * (t - 1) + 1, stride=f.tile, axis=3)
+             for p in range(f.size)]
+        slab = _combine(f.b_t, d)
     return slab
 
 
-def _output_transform(m):
-    """A^T along the three leading axes: [4, 4, 4, ...] -> [2, 2, 2, ...]."""
-    for axis in range(3):
+def _along_leading_axes(m, matrices):
+    """``matrices`` (x, y, z) applied along the three leading axes of ``m``."""
+    for axis, matrix in enumerate(matrices):
         m = jnp.moveaxis(m, axis, 0)
-        m = jnp.moveaxis(jnp.stack([m[0] + m[1] + m[2], m[1] - m[2] - m[3]]), 0, axis)
+        m = jnp.moveaxis(_combine(matrix, [m[i] for i in range(m.shape[0])]), 0, axis)
     return m
 
 
-def _output_transform_t(g):
-    """The transpose of ``_output_transform``: [2, 2, 2, ...] -> [4, 4, 4, ...]."""
-    for axis in range(3):
-        g = jnp.moveaxis(g, axis, 0)
-        g = jnp.moveaxis(jnp.stack([g[0], g[0] + g[1], g[0] - g[1], -g[1]]), 0, axis)
-    return g
+def _points(fs) -> int:
+    return int(np.prod([f.size for f in fs]))
 
 
-def _kernel_transform(rhs):
-    """U = G g G^T per axis: [3, 3, 3, C, O] -> [64, C, O] (a, b, c in x, y, z order)."""
-    g = jnp.asarray(G, rhs.dtype)
-    u = jnp.einsum("ai,bj,ck,ijkCO->abcCO", g, g, g, rhs)
-    return u.reshape(64, *rhs.shape[3:])
+def _kernel_transform(rhs, fs):
+    """U = G g G^T per axis: [3, 3, 3, C, O] -> [ax ay az, C, O] (x, y, z order)."""
+    gx, gy, gz = (jnp.asarray(f.g, rhs.dtype) for f in fs)
+    u = jnp.einsum("ai,bj,ck,ijkCO->abcCO", gx, gy, gz, rhs)
+    return u.reshape(_points(fs), *rhs.shape[3:])
 
 
 class _Plan(NamedTuple):
     """How a volume is cut into items: ``per_item`` batch elements times ``sx`` x-tiles
-    each; ``starts`` [items, 2] (batch, x) offsets into the padded input."""
+    each (``ty``, ``tz`` tiles in y and z); ``starts`` [items, 2] (batch, x) offsets
+    into the padded input; ``fs`` the (x, y, z) transforms."""
 
+    fs: tuple
     per_item: int
     sx: int
+    ty: int
+    tz: int
     slabs: int
     starts: np.ndarray
 
+    @property
+    def extent(self) -> tuple[int, int, int]:
+        """The tiled (X, Y, Z)."""
+        mx, my, mz = (f.tile for f in self.fs)
+        return mx * self.sx * self.slabs, my * self.ty, mz * self.tz
 
-def _plan(shape, channels: int) -> _Plan:
+
+def _plan(shape, channels: int, itemsize: int, fs) -> _Plan:
     """The items of a [B, X, Y, Z, .] volume whose transformed tiles (input plus output,
-    ``channels`` in all) must fit ``SLAB_BYTES``: the whole batch at once if it fits,
-    else one batch element at a time, in x-slabs if one element does not fit."""
-    b, x, y, z = shape[:4]
-    tx, ty, tz = (_tiles(n) for n in (x, y, z))
-    per_x_tile = 64 * ty * tz * channels * 4
+    ``channels`` in all, ``itemsize`` bytes each) must fit ``SLAB_BYTES``: the whole
+    batch at once if it fits, else one batch element at a time, in x-slabs if one
+    element does not fit."""
+    b = shape[0]
+    tx, ty, tz = (-(-n // f.tile) for n, f in zip(shape[1:4], fs))
+    per_x_tile = _points(fs) * ty * tz * channels * itemsize
     if b * tx * per_x_tile <= SLAB_BYTES:
-        return _Plan(b, tx, 1, np.zeros((1, 2), np.int32))
+        return _Plan(fs, b, tx, ty, tz, 1, np.zeros((1, 2), np.int32))
     slabs = min(tx, max(1, -(-tx * per_x_tile // SLAB_BYTES)))
     sx = -(-tx // slabs)
-    starts = np.array([(i, TILE * sx * s) for i in range(b) for s in range(slabs)], np.int32)
-    return _Plan(1, sx, slabs, starts)
+    starts = np.array([(i, fs[0].tile * sx * s) for i in range(b) for s in range(slabs)],
+                      np.int32)
+    return _Plan(fs, 1, sx, ty, tz, slabs, starts)
 
 
 def _pad(t, plan: _Plan, lo: int):
     """Zero-pads [B, X, Y, Z, .] to the plan's tiled extent (+ ``lo`` voxels each side)."""
-    _, x, y, z, _ = t.shape
-    ex, ey, ez = TILE * plan.sx * plan.slabs, TILE * _tiles(y), TILE * _tiles(z)
-    return jnp.pad(t, ((0, 0), (lo, lo + ex - x), (lo, lo + ey - y), (lo, lo + ez - z),
+    return jnp.pad(t, ((0, 0), *((lo, lo + e - n) for e, n in zip(plan.extent, t.shape[1:4])),
                        (0, 0)))
 
 
 def _item(t, plan: _Plan, start, halo: int):
-    """The [per_item, 2 sx + 2 halo, Y_t, Z_t, .] block of a padded volume at ``start``."""
-    size = (plan.per_item, TILE * plan.sx + 2 * halo) + t.shape[2:]
+    """The [per_item, mx sx + 2 halo, Y_t, Z_t, .] block of a padded volume at ``start``."""
+    size = (plan.per_item, plan.fs[0].tile * plan.sx + 2 * halo) + t.shape[2:]
     if size == t.shape:  # the one item of a whole-batch plan
         return t
     zero = jnp.zeros((), start.dtype)  # index dtypes must agree (int64 under x64)
     return lax.dynamic_slice(t, (start[0], start[1], zero, zero, zero), size)
 
 
-def _over_items(fn, plan: _Plan):
-    """``fn(start)`` for every item, stacked: a loop only when there is more than one."""
-    if len(plan.starts) == 1:
-        return fn(jnp.asarray(plan.starts[0]))[None]
-    return lax.map(fn, plan.starts)
-
-
-def _forward(lhs, rhs):
-    b, x, y, z, c = lhs.shape
-    o = rhs.shape[-1]
-    plan = _plan(lhs.shape, c + o)
-    n, sx, ty, tz = plan.per_item, plan.sx, _tiles(y), _tiles(z)
+def _setup(lhs, o: int, fs):
+    """The plan of a conv of ``lhs`` [B, X, Y, Z, C] to O channels and a function giving
+    the transformed input tiles [points, tiles, C] of an item."""
+    plan = _plan(lhs.shape, lhs.shape[-1] + o, lhs.dtype.itemsize, fs)
     padded = _pad(lhs, plan, 1)
-    u = _kernel_transform(rhs)  # [64, C, O]
+
+    def transformed_input(start):
+        v = _input_transform(_item(padded, plan, start, 1), fs)
+        return v.reshape(_points(fs), -1, lhs.shape[-1])
+
+    return plan, transformed_input
+
+
+def _forward(lhs, rhs, fs):
+    b, x, y, z, _ = lhs.shape
+    o = rhs.shape[-1]
+    plan, transformed_input = _setup(lhs, o, fs)
+    (mx, my, mz), sizes = (f.tile for f in fs), tuple(f.size for f in fs)
+    u = _kernel_transform(rhs, fs)  # [points, C, O]
 
     def one(start):
-        v = _input_transform(_item(padded, plan, start, 1)).reshape(64, -1, c)
-        m = lax.dot_general(v, u, (((2,), (1,)), ((0,), (0,))))  # [64, tiles, O]
-        out = _output_transform(m.reshape(4, 4, 4, n, sx, ty, tz, o))  # [2, 2, 2, n, ..]
-        out = out.transpose(3, 4, 0, 5, 1, 6, 2, 7)  # [n, sx, 2, ty, 2, tz, 2, O]
-        return out.reshape(n, TILE * sx, TILE * ty, TILE * tz, o)
+        prod = lax.dot_general(transformed_input(start), u,
+                               (((2,), (1,)), ((0,), (0,))))  # [points, tiles, O]
+        prod = prod.reshape(*sizes, plan.per_item, plan.sx, plan.ty, plan.tz, o)
+        out = _along_leading_axes(prod, [f.a_t for f in fs])  # [mx, my, mz, n, sx, ty, tz, O]
+        out = out.transpose(3, 4, 0, 5, 1, 6, 2, 7)  # [n, sx, mx, ty, my, tz, mz, O]
+        return out.reshape(plan.per_item, mx * plan.sx, my * plan.ty, mz * plan.tz, o)
 
-    out = _over_items(one, plan)  # [items, n, 2 sx, 2 ty, 2 tz, O]
-    out = out.reshape(b, plan.slabs * TILE * sx, TILE * ty, TILE * tz, o)
-    return out[:, :x, :y, :z]
+    if len(plan.starts) == 1:
+        out = one(jnp.asarray(plan.starts[0]))
+    else:
+        out = lax.map(one, plan.starts)  # [items, 1, mx sx, my ty, mz tz, O]
+    return out.reshape(b, *plan.extent, o)[:, :x, :y, :z]
 
 
-def _kernel_grad(lhs, g, rhs_shape):
+def _kernel_grad(lhs, g, rhs_shape, fs):
     """dL/dW [3, 3, 3, C, O] in the Winograd domain, item by item (see the module doc)."""
-    b, x, y, z, c = lhs.shape
-    o = rhs_shape[-1]
-    plan = _plan(lhs.shape, c + o)
-    n, sx, ty, tz = plan.per_item, plan.sx, _tiles(y), _tiles(z)
-    padded = _pad(lhs, plan, 1)
+    c, o = rhs_shape[3:]
+    plan, transformed_input = _setup(lhs, o, fs)
+    (mx, my, mz), sizes = (f.tile for f in fs), tuple(f.size for f in fs)
     g_tiled = _pad(g, plan, 0)  # zero on the cropped voxels
 
     def one(start):
-        v = _input_transform(_item(padded, plan, start, 1)).reshape(64, -1, c)
-        gs = _item(g_tiled, plan, start, 0).reshape(n, sx, TILE, ty, TILE, tz, TILE, o)
-        gs = gs.transpose(2, 4, 6, 0, 1, 3, 5, 7)  # [2, 2, 2, n, sx, ty, tz, O]
-        dm = _output_transform_t(gs).reshape(64, -1, o)  # [64, tiles, O]
-        return lax.dot_general(v, dm, (((1,), (1,)), ((0,), (0,))))  # [64, C, O]
+        gs = _item(g_tiled, plan, start, 0).reshape(
+            plan.per_item, plan.sx, mx, plan.ty, my, plan.tz, mz, o)
+        gs = gs.transpose(2, 4, 6, 0, 1, 3, 5, 7)  # [mx, my, mz, n, sx, ty, tz, O]
+        dm = _along_leading_axes(gs, [f.a_t.T for f in fs]).reshape(_points(fs), -1, o)
+        return lax.dot_general(transformed_input(start), dm,
+                               (((1,), (1,)), ((0,), (0,))))  # [points, C, O]
 
     if len(plan.starts) == 1:
         d_u = one(jnp.asarray(plan.starts[0]))
     else:
         d_u, _ = lax.scan(lambda acc, s: (acc + one(s), None),
-                          jnp.zeros((64, c, o), lhs.dtype), plan.starts)
-    gm = jnp.asarray(G, lhs.dtype)
-    return jnp.einsum("ai,bj,ck,abcCO->ijkCO", gm, gm, gm, d_u.reshape(4, 4, 4, c, o))
+                          jnp.zeros((_points(fs), c, o), lhs.dtype), plan.starts)
+    gx, gy, gz = (jnp.asarray(f.g, lhs.dtype) for f in fs)
+    return jnp.einsum("ai,bj,ck,abcCO->ijkCO", gx, gy, gz, d_u.reshape(*sizes, c, o))
 
 
-@jax.custom_vjp
-def conv3x3(lhs, rhs):
+def _transforms(tiles) -> tuple:
+    """The (x, y, z) transforms of ``tiles`` (an int for all three axes, or three)."""
+    tiles = (tiles,) * 3 if isinstance(tiles, int) else tuple(tiles)
+    if len(tiles) != 3 or any(t not in TRANSFORMS for t in tiles):
+        raise ValueError(f"winograd.conv3x3 (vtp_jax/ops/winograd.py): tiles must be one "
+                         f"of {sorted(TRANSFORMS)} outputs per axis, for all three axes or "
+                         f"each of x, y, z, got {tiles!r}")
+    return tuple(TRANSFORMS[t] for t in tiles)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def conv3x3(lhs, rhs, tiles=2):
     """Stride-1 3D convolution with a 3x3x3 kernel and one voxel of zero padding per
-    side ('SAME'), by Winograd F(2x2x2, 3x3x3).
+    side ('SAME'), by Winograd F(mx x my x mz, 3x3x3).
 
     Note: B batch, X Y Z spatial, C input and O output channels.
 
     Args:
       lhs: [B, X, Y, Z, C] (any X, Y, Z >= 1).
       rhs: [3, 3, 3, C, O] (DHWIO, as ``flax.linen.Conv``).
+      tiles: outputs per tile, 2 or 4 (``TRANSFORMS``), for all axes or a tuple per
+        (x, y, z) axis; see the module doc for the round-off of each.
 
     Returns:
       [B, X, Y, Z, O]: ``lax.conv_general_dilated(lhs, rhs, (1, 1, 1), "SAME",
-      dimension_numbers=("NDHWC", "DHWIO", "NDHWC"))`` up to float32 round-off.
+      dimension_numbers=("NDHWC", "DHWIO", "NDHWC"))`` up to round-off.
     """
-    return _forward(lhs, rhs)
+    return _forward(lhs, rhs, _transforms(tiles))
 
 
-def _conv3x3_fwd(lhs, rhs):
-    return _forward(lhs, rhs), (lhs, rhs)
+def _conv3x3_fwd(lhs, rhs, tiles):
+    return conv3x3(lhs, rhs, tiles), (lhs, rhs)
 
 
-def _conv3x3_bwd(residuals, g):
+def _conv3x3_bwd(tiles, residuals, g):
     lhs, rhs = residuals
     g = g.astype(lhs.dtype)
-    d_lhs = conv3x3(g, jnp.swapaxes(rhs[::-1, ::-1, ::-1], 3, 4))
-    return d_lhs, _kernel_grad(lhs, g, rhs.shape).astype(rhs.dtype)
+    d_lhs = conv3x3(g, jnp.swapaxes(rhs[::-1, ::-1, ::-1], 3, 4), tiles)
+    return d_lhs, _kernel_grad(lhs, g, rhs.shape, _transforms(tiles)).astype(rhs.dtype)
 
 
 conv3x3.defvjp(_conv3x3_fwd, _conv3x3_bwd)
@@ -217,3 +283,10 @@ conv3x3.defvjp(_conv3x3_fwd, _conv3x3_bwd)
 def applies(rhs_shape, pads) -> bool:
     """True for the case ``conv3x3`` computes: a 3x3x3 kernel with 'SAME' padding."""
     return tuple(rhs_shape[:3]) == (3, 3, 3) and tuple(map(tuple, pads)) == ((1, 1),) * 3
+
+
+def tiles_for(shape, max_pad: float) -> tuple[int, int, int]:
+    """Per-axis tiles for a [B, X, Y, Z, .] volume: 4 where tiling that axis in 4s pads
+    it to at most ``max_pad`` times its tiling in 2s, else 2."""
+    return tuple(4 if -(-n // 4) * 4 <= max_pad * (-(-n // 2) * 2) else 2
+                 for n in shape[1:4])
