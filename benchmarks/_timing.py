@@ -103,13 +103,17 @@ def torch_matmul_flops(*, runs: int = 3, n: int = MATMUL_N) -> float:
 
 
 def add_no_winograd_flag(parser) -> None:
-    """``--no-winograd`` (the JAX convolutions without Winograd) and ``--winograd-f2``
-    (Winograd tiles of 2 on every axis, no F(4, 3)): the before/afters of
-    ``vtp_jax/ops/winograd.py``; ``apply_no_winograd(args)`` after parsing."""
+    """``--no-winograd`` (the JAX convolutions without Winograd), ``--winograd-f2``
+    (Winograd tiles of 2 on every axis, no F(4, 3)) and ``--no-fft`` (large kernels
+    unfolded): the before/afters of ``vtp_jax/ops/winograd.py`` and ``fft_conv.py``;
+    ``apply_no_winograd(args)`` after parsing."""
     parser.add_argument("--no-winograd", action="store_true",
                         help="JAX convolutions without Winograd (vtp_jax/ops/winograd.py)")
     parser.add_argument("--winograd-f2", action="store_true",
                         help="Winograd F(2x2x2, 3x3x3) only (no tiles of 4)")
+    parser.add_argument("--no-fft", action="store_true",
+                        help="large kernels unfolded, not through the FFT "
+                             "(vtp_jax/ops/fft_conv.py)")
 
 
 def apply_no_winograd(args) -> None:
@@ -119,6 +123,8 @@ def apply_no_winograd(args) -> None:
         conv3d.WINOGRAD_MIN_CHANNELS = 10 ** 9  # no conv has this many channels
     if args.winograd_f2:
         conv3d.WINOGRAD_TILE4_MAX_PAD = 0.0
+    if args.no_fft:
+        conv3d.FFT_MIN_TAPS = 10 ** 9
 
 
 def load_average() -> str:

@@ -10,7 +10,8 @@ models use it (``conv_general_dilated``: unfold + custom backward / output-side
 products), the same forward with autodiff's backward (``conv_general_dilated_autodiff``),
 XLA's own 3D convolution (``lax.conv_general_dilated``), Winograd F(2x2x2, 3x3x3) and
 F(4x4x4, 3x3x3) on every axis (``vtp_jax.ops.winograd.conv3x3``, k3 only; the
-``vtp_jax`` column picks the tile per axis) and, with ``--torch``, eager
+``vtp_jax`` column picks the tile per axis), the FFT convolution
+(``vtp_jax.ops.fft_conv.conv3d_fft``, k >= 5) and, with ``--torch``, eager
 ``torch.nn.Conv3d`` (2 threads). Medians of ``--runs`` after one warm-up call.
 """
 
@@ -27,7 +28,7 @@ from jax import lax
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import _timing  # noqa: E402
 
-from vtp_jax.ops import conv3d, winograd  # noqa: E402
+from vtp_jax.ops import conv3d, fft_conv, winograd  # noqa: E402
 
 
 DN = ("NDHWC", "DHWIO", "NDHWC")
@@ -53,6 +54,8 @@ JAX_PATHS = {
     # Winograd with its own backward, whatever the dispatch thresholds.
     "winograd_f2": lambda x, w, *args, **kwargs: winograd.conv3x3(x, w, 2),
     "winograd_f4": lambda x, w, *args, **kwargs: winograd.conv3x3(x, w, 4),
+    "fft": lambda x, w, *args, **kwargs: fft_conv.conv3d_fft(
+        x, w, ((w.shape[0] // 2, w.shape[0] // 2),) * 3),
 }
 
 
@@ -66,7 +69,7 @@ def bench_jax(spatial, c, o, k, runs):
     w = jax.random.normal(key_w, (k, k, k, c, o)) * 0.1
     out = {}
     for name, conv in JAX_PATHS.items():
-        if name.startswith("winograd") and k != 3:
+        if (name.startswith("winograd") and k != 3) or (name == "fft" and k < 5):
             continue
 
         def f(x, w, conv=conv):
@@ -103,7 +106,9 @@ def main(argv=None):
     parser.add_argument("--torch", action="store_true", help="also time torch.nn.Conv3d")
     parser.add_argument("--runs", type=int, default=7)
     parser.add_argument("--json", type=pathlib.Path)
+    _timing.add_no_winograd_flag(parser)
     args = parser.parse_args(argv)
+    _timing.apply_no_winograd(args)
     columns = list(JAX_PATHS) + (["torch"] if args.torch else [])
     print("| conv | " + " | ".join(f"{c} fwd / fwd+bwd ms" for c in columns) + " |")
     print("|---|" + "---|" * len(columns))

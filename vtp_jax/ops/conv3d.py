@@ -35,12 +35,18 @@ voxels (V2V's, the VTP conv branch's) run in the Winograd domain instead
 volume in 4s pads it little, else F(2x2x2, 3x3x3), 3.4x fewer; its own backward;
 ``WINOGRAD_MIN_CHANNELS``, ``WINOGRAD_MIN_VOXELS``, ``WINOGRAD_TILE4_MAX_PAD``).
 
+Kernels of at least 5x5x5 taps (V2V's 7x7x7 front conv) run through the FFT
+(``vtp_jax.ops.fft_conv``: one complex multiply-add per frequency and channel pair
+instead of k^3 per voxel; autodiff's backward, forward mode included) while the
+kernel's spectrum stays small (``FFT_MIN_TAPS``, ``FFT_MAX_SPECTRUM_BYTES``).
+
 The result is the same convolution (same kernel layout and values): only the order of
-the floating-point sums (and, for Winograd, float32 round-off) differs. Only the case
-the models use is rewritten (NDHWC / DHWIO, stride 1, no dilation, one feature group);
-anything else falls through to ``lax.conv_general_dilated``. The custom backward supports reverse mode at any order
-(``grad`` of ``grad``) but not forward mode (``jvp``); ``conv_general_dilated_autodiff``
-is the same forward with autodiff's backward, for forward-mode users.
+the floating-point sums (and, for Winograd and the FFT, float32 round-off) differs. Only
+the case the models use is rewritten (NDHWC / DHWIO, stride 1, no dilation, one feature
+group); anything else falls through to ``lax.conv_general_dilated``. The custom
+backward supports reverse mode at any order (``grad`` of ``grad``) but not forward mode
+(``jvp``); ``conv_general_dilated_autodiff`` is the same forward with autodiff's
+backward, for forward-mode users.
 """
 
 import functools
@@ -50,7 +56,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from vtp_jax.ops import winograd
+from vtp_jax.ops import fft_conv, winograd
 from vtp_jax.ops.mixed_matmul import matmul
 
 
@@ -84,6 +90,23 @@ WINOGRAD_MIN_VOXELS = 16 ** 3
 # every axis (round-off ~5e-7 of the largest output, against ~3e-5 with F(4) on all
 # three). Timings in benchmarks/RESULTS.md "session 7".
 WINOGRAD_TILE4_MAX_PAD = 1.1
+
+
+# Kernels with at least this many taps run through the FFT, if their spectrum [C, O, Nx,
+# Ny, Nz / 2 + 1] (complex) fits FFT_MAX_SPECTRUM_BYTES; 0 taps would send every conv,
+# 10**9 none. Forward / fwd + bwd on the 2-core AMD EPYC, unfold -> FFT: k7 17 -> 16 at
+# 80x80x20 622 / 2907 -> 234 / 556 ms, k7 15 -> 16 at 64^3 1318 / 5480 -> 347 / 831 ms,
+# k5 32 -> 32 at 16^3 34 / 92 -> 18 / 50 ms.
+FFT_MIN_TAPS = 125
+FFT_MAX_SPECTRUM_BYTES = 2 ** 30
+
+
+def _use_fft(lhs, rhs, pads, preferred_element_type) -> bool:
+    if math.prod(rhs.shape[:3]) < FFT_MIN_TAPS or preferred_element_type is not None:
+        return False
+    if lhs.dtype not in (jnp.float32, jnp.float64) or lhs.dtype != rhs.dtype:
+        return False
+    return fft_conv.spectrum_bytes(lhs.shape, rhs.shape, pads) <= FFT_MAX_SPECTRUM_BYTES
 
 
 def _is_ndhwc(dimension_numbers) -> bool:
@@ -304,6 +327,8 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
             feature_group_count=feature_group_count, batch_group_count=batch_group_count,
             precision=precision, preferred_element_type=preferred_element_type)
     pads = _pads(lhs, rhs, padding)
+    if _use_fft(lhs, rhs, pads, preferred_element_type):
+        return fft_conv.conv3d_fft(lhs, rhs, pads)
     products = _use_output_products(rhs.shape)
     if (custom_backward and not products
             and _use_winograd(lhs, rhs, pads, preferred_element_type)):

@@ -1,0 +1,115 @@
+"""Stride-1 3D convolution through the FFT, for large kernels (V2V's 7x7x7 front conv).
+
+Why: a direct k^3 conv costs k^3 multiply-adds per output voxel and channel pair (343
+for V2V's k7); in the frequency domain it is one complex multiply-add per frequency and
+channel pair, plus the transforms. On the 2-core AMD EPYC the CPN's 17 -> 16 k7 conv at
+80x80x20 took 557 ms forward as an unfolded 2D conv (``vtp_jax.ops.conv3d``), 2.4 s
+forward + backward; timings of this path in benchmarks/RESULTS.md "session 7".
+
+Correlation (the convolution of deep learning, no kernel flip) with explicit padding:
+``y[n] = sum_t w[t] x[n + t - lo]`` for n < X' = X + lo + hi - k + 1, zero outside x.
+With x zero-padded to a length N >= X + max(lo, hi) per axis, the circular correlation
+equals y on its first X' entries (no index wraps onto the data), and in the frequency
+domain it is ``Y[f] = X[f] K[f]`` with ``K[f] = sum_t w[t] exp(+2 pi i f (t - lo) / N)``.
+X comes from ``jnp.fft.rfftn`` (real input: z keeps N_z / 2 + 1 frequencies); K, of a
+kernel with only k taps per axis, from three small DFT matrix products (cheaper than an
+FFT of the zero-padded kernel, C * O of them), written as real products. The
+channel sum is an elementwise multiply and reduce over C (a batched complex matmul of
+[1, C] x [C, O] per frequency ran 7x slower). Gradients are autodiff's (FFTs and
+products transpose to FFTs and products). Round-off: ~5e-7 of the largest output in
+float32.
+"""
+
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+
+def fft_length(n: int) -> int:
+    """The smallest length >= n with no prime factor above 5 (fast for the FFT)."""
+    m = n
+    while True:
+        r = m
+        for p in (2, 3, 5):
+            while r % p == 0:
+                r //= p
+        if r == 1:
+            return m
+        m += 1
+
+
+def fft_lengths(spatial, pads) -> tuple[int, int, int]:
+    """FFT lengths (Nx, Ny, Nz) for a volume of extent ``spatial`` under ``pads``."""
+    return tuple(fft_length(n + max(lo, hi)) for n, (lo, hi) in zip(spatial, pads))
+
+
+def spectrum_bytes(lhs_shape, rhs_shape, pads) -> int:
+    """Bytes of the kernel spectrum [C, O, Nx, Ny, Nz // 2 + 1] (complex64) that
+    ``conv3d_fft`` builds for these shapes."""
+    nx, ny, nz = fft_lengths(lhs_shape[1:4], pads)
+    return 8 * rhs_shape[3] * rhs_shape[4] * nx * ny * (nz // 2 + 1)
+
+
+def _dft(taps: int, lo: int, n: int, half: bool) -> np.ndarray:
+    """[F, taps] with F = n (or n // 2 + 1 if ``half``): exp(+2 pi i f (t - lo) / n)."""
+    f = np.arange(n // 2 + 1 if half else n)[:, None]
+    t = np.arange(taps)[None, :] - lo
+    return np.exp(2j * np.pi * f * t / n)
+
+
+def _dft_along(d: np.ndarray, re, im, axis: int):
+    """(D_r + i D_i) (re + i im) contracted along ``axis`` of [..., k, ...] -> [..., F,
+    ...] as real products of the stacked parts (``im`` None: a real input); returns
+    (real, imag)."""
+    dr, di = d.real, d.imag
+    if im is None:
+        parts, matrix = re[None], np.stack([dr, di])[:, None]  # [1, ...], [2, 1, F, k]
+    else:
+        parts = jnp.stack([re, im])  # [2, ...]
+        matrix = np.array([[dr, -di], [di, dr]])  # [2 (out re/im), 2 (in re/im), F, k]
+    out = jnp.tensordot(jnp.asarray(matrix, re.dtype), parts, axes=((1, 3), (0, axis + 1)))
+    return jnp.moveaxis(out[0], 0, axis), jnp.moveaxis(out[1], 0, axis)
+
+
+def _kernel_spectrum(rhs, pads, lengths):
+    """K [C, O, Nx, Ny, Nz // 2 + 1] complex of a [kx, ky, kz, C, O] kernel, in the
+    channels-first layout of ``jnp.fft.rfftn`` over the trailing axes."""
+    w = rhs.transpose(3, 4, 0, 1, 2)  # [C, O, kx, ky, kz]
+    (lx, _), (ly, _), (lz, _) = pads
+    nx, ny, nz = lengths
+    # z first (the half spectrum), then y, then x: the big result comes last.
+    re, im = _dft_along(_dft(w.shape[4], lz, nz, True), w, None, 4)
+    re, im = _dft_along(_dft(w.shape[3], ly, ny, False), re, im, 3)
+    re, im = _dft_along(_dft(w.shape[2], lx, nx, False), re, im, 2)
+    return lax.complex(re, im)
+
+
+def conv3d_fft(lhs, rhs, pads):
+    """The stride-1 3D correlation of ``lhs`` with ``rhs`` under explicit ``pads``, by FFT.
+
+    Note: B batch, X Y Z spatial, C input and O output channels.
+
+    Args:
+      lhs: [B, X, Y, Z, C] float32 (or float64).
+      rhs: [kx, ky, kz, C, O] (DHWIO, as ``flax.linen.Conv``).
+      pads: ((lo, hi),) per spatial axis, each >= 0.
+
+    Returns:
+      [B, X', Y', Z', O], X' = X + lo + hi - kx + 1 (and so on): ``lax.conv_general_dilated``
+      with those pads, NDHWC / DHWIO, up to round-off.
+    """
+    b, *spatial, c = lhs.shape
+    ks = rhs.shape[:3]
+    lengths = fft_lengths(spatial, pads)
+    out_extent = tuple(n + lo + hi - k + 1 for n, (lo, hi), k in zip(spatial, pads, ks))
+    # Channels first: the FFTs run over the trailing axes.
+    padded = jnp.pad(lhs.transpose(0, 4, 1, 2, 3),
+                     ((0, 0), (0, 0), *((0, m - n) for m, n in zip(lengths, spatial))))
+    x_hat = jnp.fft.rfftn(padded, axes=(2, 3, 4))  # [B, C, Nx, Ny, Fz]
+    kernel = _kernel_spectrum(rhs, pads, lengths).astype(x_hat.dtype)  # [C, O, Nx, Ny, Fz]
+    # The channel sum as C multiply-adds of whole spectra (one fused pass; a batched
+    # [1, C] x [C, O] matmul per frequency ran several times slower).
+    y_hat = jnp.sum(x_hat[:, :, None] * kernel[None], axis=1)  # [B, O, Nx, Ny, Fz]
+    y = jnp.fft.irfftn(y_hat, s=lengths, axes=(2, 3, 4)).astype(lhs.dtype)
+    y = y[:, :, :out_extent[0], :out_extent[1], :out_extent[2]]
+    return y.transpose(0, 2, 3, 4, 1)
