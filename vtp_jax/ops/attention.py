@@ -198,6 +198,10 @@ def sinkhorn_attention(
     # Head-major [H, N, T, D] makes every einsum below a plain batched GEMM (measured
     # ~1.5x faster than token-major at L = 32768 on CPU).
     qb, kb, vb = (jnp.moveaxis(x.reshape(n, t, h, d), 2, 0) for x in (q, k, v))
+    # The 1/sqrt(D) scale on the queries (T x D per bucket) rather than on the logits
+    # (T x S): on CPU, XLA's attention fusion materialised the broadcast scale as a full
+    # [H, N, T, S] operand.
+    q_scaled = qb * jnp.asarray(scale, qb.dtype)
 
     # AttentionSortNet pools all queries into one bucket for n_sortcut (SimpleSortNet not).
     pool = n_sortcut > 0 and sort_net == "attention"
@@ -241,9 +245,10 @@ def sinkhorn_attention(
         k_shared = k_sorted[:, :s].reshape(h, s * t, d)  # [H, S, D]
         v_shared = v_sorted[:, :s].reshape(h, s * t, d)
         logits = jnp.concatenate(
-            [jnp.einsum("hntd,hsd->hnts", qb, k_shared), jnp.einsum("hntd,hnsd->hnts", qb, kb)],
+            [jnp.einsum("hntd,hsd->hnts", q_scaled, k_shared),
+             jnp.einsum("hntd,hnsd->hnts", q_scaled, kb)],
             axis=-1,
-        ) * scale  # [H, N, T, S + T]
+        )  # [H, N, T, S + T]
         probs = jax.nn.softmax(logits.astype(dtype), axis=-1).astype(v.dtype)
         out = jnp.einsum("hnts,hsd->hntd", probs[..., : s * t], v_shared) + jnp.einsum(
             "hnts,hnsd->hntd", probs[..., s * t :], vb
@@ -252,7 +257,7 @@ def sinkhorn_attention(
         # Rows u*k..u*k+k-1 of the sorted buckets are the picks of query bucket u.
         keys = jnp.concatenate([k_sorted.reshape(h, n, -1, d), kb], axis=2)  # [H, N, S, D]
         values = jnp.concatenate([v_sorted.reshape(h, n, -1, d), vb], axis=2)
-        logits = jnp.einsum("hntd,hnsd->hnts", qb, keys) * scale  # [H, N, T, S]
+        logits = jnp.einsum("hntd,hnsd->hnts", q_scaled, keys)  # [H, N, T, S]
         probs = jax.nn.softmax(logits.astype(dtype), axis=-1).astype(v.dtype)
         out = jnp.einsum("hnts,hnsd->hntd", probs, values)  # [H, N, T, D]
     return jnp.moveaxis(out, 0, 2).reshape(length, h, d)

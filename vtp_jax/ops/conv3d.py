@@ -75,7 +75,7 @@ KERNEL_GRAD_MIN_TAPS = 125
 # output-side products (17 -> 17 does not: 12 -> 29 ms fwd + bwd at 16^3).
 OUTPUT_PRODUCTS_MIN_RATIO = 4
 # 3x3x3 'SAME' convolutions with at least this many input and output channels (and not
-# thin-output) run as Winograd F(2x2x2, 3x3x3) (``vtp_jax.ops.winograd``); fwd + bwd on
+# thin-output, below) run as Winograd F(2x2x2, 3x3x3) (``vtp_jax.ops.winograd``); fwd + bwd on
 # the 2-core AMD EPYC, unfold -> Winograd: 32 -> 32 at 80x80x20 982 -> 638 ms, 64 -> 64
 # at 40x40x10 434 -> 144 ms, 128 -> 256 at 30^3 2459 -> 1221 ms, 32 -> 64 at 16^3 40 ->
 # 30 ms; 17 -> 32 at 16^3 is even (16 ms).
@@ -90,6 +90,12 @@ WINOGRAD_MIN_VOXELS = 16 ** 3
 # every axis (round-off ~5e-7 of the largest output, against ~3e-5 with F(4) on all
 # three). Timings in benchmarks/RESULTS.md "session 7".
 WINOGRAD_TILE4_MAX_PAD = 1.1
+# Thin-output convolutions (output products) with at least this many input channels run
+# as Winograd instead, where it applies; fwd / fwd + bwd ms, products -> Winograd: 128 ->
+# 17 at 16^3 10.4 / 38.2 -> 10.3 / 26.3, at 10 x 16^3 136 / 454 -> 103 / 197, 512 -> 17
+# at 32^3 337 / 1129 -> 289 / 726, at 30^3 even; 64 -> 17 at 16^3 loses (6.9 / 15.5 ->
+# 7.9 / 19.8).
+WINOGRAD_THIN_MIN_IN = 128
 
 
 # Kernels with at least this many taps run through the FFT, if their spectrum [C, O, Nx,
@@ -330,7 +336,7 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
     if _use_fft(lhs, rhs, pads, preferred_element_type):
         return fft_conv.conv3d_fft(lhs, rhs, pads)
     products = _use_output_products(rhs.shape)
-    if (custom_backward and not products
+    if (custom_backward and (not products or rhs.shape[3] >= WINOGRAD_THIN_MIN_IN)
             and _use_winograd(lhs, rhs, pads, preferred_element_type)):
         return winograd.conv3x3(lhs, rhs, winograd.tiles_for(lhs.shape, WINOGRAD_TILE4_MAX_PAD))
     if custom_backward:

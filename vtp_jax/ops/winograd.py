@@ -120,8 +120,9 @@ def _points(fs) -> int:
 
 def _kernel_transform(rhs, fs):
     """U = G g G^T per axis: [3, 3, 3, C, O] -> [ax ay az, C, O] (x, y, z order)."""
-    gx, gy, gz = (jnp.asarray(f.g, rhs.dtype) for f in fs)
-    u = jnp.einsum("ai,bj,ck,ijkCO->abcCO", gx, gy, gz, rhs)
+    # Written out as adds of the 3 taps (``_combine``): as an einsum, XLA ran these as
+    # matrix products with 6 columns, 2.8 ms for a 128 -> 17 kernel on the 2-core EPYC.
+    u = _along_leading_axes(rhs, [f.g for f in fs])
     return u.reshape(_points(fs), *rhs.shape[3:])
 
 
@@ -232,8 +233,7 @@ def _kernel_grad(lhs, g, rhs_shape, fs):
     else:
         d_u, _ = lax.scan(lambda acc, s: (acc + one(s), None),
                           jnp.zeros((_points(fs), c, o), lhs.dtype), plan.starts)
-    gx, gy, gz = (jnp.asarray(f.g, lhs.dtype) for f in fs)
-    return jnp.einsum("ai,bj,ck,abcCO->ijkCO", gx, gy, gz, d_u.reshape(*sizes, c, o))
+    return _along_leading_axes(d_u.reshape(*sizes, c, o), [f.g.T for f in fs])  # G^T dU G
 
 
 def _transforms(tiles) -> tuple:
