@@ -1,5 +1,5 @@
-"""3x3x3 stride-1 'same' convolution by Winograd's minimal filtering F(m x m x m, 3x3x3),
-with output tiles of m = 2 or 4 voxels per axis.
+"""3x3x3 stride-1 'same' convolution by Winograd's minimal filtering F(mx x my x mz,
+3x3x3), with output tiles of m = 2 or 4 voxels, chosen per axis.
 
 Why: a direct 3x3x3 conv costs 27 multiply-adds per output voxel and channel pair; in
 the Winograd domain an m x m x m output tile needs one per point of its (m+2)^3 input
