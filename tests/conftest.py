@@ -51,6 +51,16 @@ def fast_compiles():
 
 
 @pytest.fixture
+def optimized_compiles():
+    """XLA optimisations on for one test (the opposite of ``fast_compiles``): for tests
+    that run a real model over many frames, where compute outweighs compilation."""
+    old = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", False)
+    yield
+    jax.config.update("jax_disable_most_optimizations", old)
+
+
+@pytest.fixture
 def key():
     """A fresh typed PRNG key (same seed in every test: tests are deterministic)."""
     return jax.random.key(0)

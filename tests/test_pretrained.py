@@ -17,8 +17,12 @@ MODELS = sorted(p.parent for p in (REPO / "pretrained").glob("*/config.json"))
 
 
 @pytest.mark.parametrize("model_dir", MODELS, ids=[p.name for p in MODELS])
-def test_shipped_model_reproduces_fixture_result(model_dir, data_file):
+def test_shipped_model_reproduces_fixture_result(model_dir, data_file, request):
     name = model_dir.name
+    if name == "panoptic":
+        # 40 frames through the head: with XLA's optimisations 23 s instead of 37 s from
+        # a cold compilation cache (Shelf and Campus, compile-bound, lose 4-5 s with them).
+        request.getfixturevalue("optimized_compiles")
     recorded = json.loads((REPO / "results" / f"{name}_{name}.json").read_text())
     config = ml_collections.ConfigDict(json.loads((model_dir / "config.json").read_text()))
     variables, step = experiment.restore_variables(config, model_dir)
