@@ -181,3 +181,20 @@ def test_matmul_conv_grads_vmap_and_switch(getkey):
                                atol=1e-3)
     with pytest.raises(ValueError, match="must have C = 3"):
         conv3d_matmuls(x, jnp.ones((3, 3, 3, 4, 4)))
+
+
+@pytest.mark.parametrize("c,winograd_expected", [(128, True), (96, False)])
+def test_thin_output_convs_take_winograd_from_128_inputs(getkey, c, winograd_expected):
+    """128 -> 17 (the cpu-small decoder) runs as Winograd, 96 -> 17 (>= 4 O, < 128) as
+    output products; both equal lax."""
+    from vtp_jax.ops import winograd
+
+    x = jax.random.normal(getkey(), (1, 16, 16, 16, c))
+    w = jax.random.normal(getkey(), (3, 3, 3, c, 17)) * 0.1
+    with mock.patch.object(winograd, "conv3x3", wraps=winograd.conv3x3) as spy:
+        got = conv_general_dilated(x, w, (1, 1, 1), "SAME", dimension_numbers=DN)
+    assert spy.called == winograd_expected
+    assert conv3d_ops._use_output_products(w.shape)
+    want = _reference(x, w, "SAME")
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4,
+                               atol=5e-5 * float(jnp.max(jnp.abs(want))))

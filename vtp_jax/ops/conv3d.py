@@ -30,9 +30,10 @@ custom backward is two products with an input-side unfold of the thin gradient:
 fwd + bwd of 512 -> 17 at 30^3 2035 -> 768 ms, 128 -> 17 at 16^3 62 -> 47 ms.
 
 3x3x3 'SAME' convolutions of at least 16 channels in and out on volumes of at least 16^3
-voxels (V2V's, the VTP conv branch's) run in the Winograd domain instead
-(``vtp_jax.ops.winograd``: F(4x4x4, 3x3x3), 8x fewer multiplies, where tiling the
-volume in 4s pads it little, else F(2x2x2, 3x3x3), 3.4x fewer; its own backward;
+voxels (V2V's, the VTP conv branch's, and the thin-output ones with at least
+``WINOGRAD_THIN_MIN_IN`` input channels, the decoder's) run in the Winograd domain instead
+(``vtp_jax.ops.winograd``: tiles of 4 outputs, F(4, 3), on the axes that tile in 4s
+with little padding, else tiles of 2, F(2, 3): up to 8x fewer multiplies; its own backward;
 ``WINOGRAD_MIN_CHANNELS``, ``WINOGRAD_MIN_VOXELS``, ``WINOGRAD_TILE4_MAX_PAD``).
 
 Kernels of at least 5x5x5 taps (V2V's 7x7x7 front conv) run through the FFT
@@ -93,8 +94,8 @@ WINOGRAD_TILE4_MAX_PAD = 1.1
 # Thin-output convolutions (output products) with at least this many input channels run
 # as Winograd instead, where it applies; fwd / fwd + bwd ms, products -> Winograd: 128 ->
 # 17 at 16^3 10.4 / 38.2 -> 10.3 / 26.3, at 10 x 16^3 136 / 454 -> 103 / 197, 512 -> 17
-# at 32^3 337 / 1129 -> 289 / 726, at 30^3 even; 64 -> 17 at 16^3 loses (6.9 / 15.5 ->
-# 7.9 / 19.8).
+# at 32^3 337 / 1129 -> 289 / 726, at 30^3 even. Between 4 O and this (none in the
+# models) the products stay, unmeasured against Winograd.
 WINOGRAD_THIN_MIN_IN = 128
 
 
