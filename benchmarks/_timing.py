@@ -102,11 +102,11 @@ def torch_matmul_flops(*, runs: int = 3, n: int = MATMUL_N) -> float:
     return 2.0 * n**3 / median(time_runs(fn, runs=runs, warmup=1))
 
 
-def add_no_winograd_flag(parser) -> None:
+def add_conv_path_flags(parser) -> None:
     """``--no-winograd`` (the JAX convolutions without Winograd), ``--winograd-f2``
     (Winograd tiles of 2 on every axis, no F(4, 3)) and ``--no-fft`` (large kernels
     unfolded): the before/afters of ``vtp_jax/ops/winograd.py`` and ``fft_conv.py``;
-    ``apply_no_winograd(args)`` after parsing."""
+    ``apply_conv_path_flags(args)`` after parsing."""
     parser.add_argument("--no-winograd", action="store_true",
                         help="JAX convolutions without Winograd (vtp_jax/ops/winograd.py)")
     parser.add_argument("--winograd-f2", action="store_true",
@@ -116,7 +116,7 @@ def add_no_winograd_flag(parser) -> None:
                              "(vtp_jax/ops/fft_conv.py)")
 
 
-def apply_no_winograd(args) -> None:
+def apply_conv_path_flags(args) -> None:
     from vtp_jax.ops import conv3d
 
     if args.no_winograd:

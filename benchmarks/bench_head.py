@@ -251,10 +251,10 @@ def main():
     parser.add_argument("--matmul-dtype", choices=("float32", "bfloat16"), default="float32",
                         help="JAX head's Dense products (VTPHead.matmul_dtype); torch stays "
                              "float32")
-    _timing.add_no_winograd_flag(parser)
+    _timing.add_conv_path_flags(parser)
     parser.add_argument("--json", type=pathlib.Path, default=None)
     args = parser.parse_args()
-    _timing.apply_no_winograd(args)
+    _timing.apply_conv_path_flags(args)
     if args.runs < 1 or args.batch < 1:
         parser.error("--runs and --batch must be >= 1")
 

@@ -185,10 +185,10 @@ def main():
     parser.add_argument("--runs", type=int, default=5)
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--torch-threads", type=int, default=2)
-    _timing.add_no_winograd_flag(parser)
+    _timing.add_conv_path_flags(parser)
     parser.add_argument("--json", type=pathlib.Path, default=None)
     args = parser.parse_args()
-    _timing.apply_no_winograd(args)
+    _timing.apply_conv_path_flags(args)
     presets = list(args.preset) + (["paper"] if args.big and "paper" not in args.preset else [])
     if args.framework != "jax":
         import torch

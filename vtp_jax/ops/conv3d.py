@@ -259,7 +259,9 @@ def _use_winograd(lhs, rhs, pads, preferred_element_type) -> bool:
     return (winograd.applies(rhs.shape, pads) and lhs.dtype == rhs.dtype == jnp.float32
             and preferred_element_type in (None, jnp.float32)
             and min(rhs.shape[3], rhs.shape[4]) >= WINOGRAD_MIN_CHANNELS
-            and math.prod(lhs.shape[1:4]) >= WINOGRAD_MIN_VOXELS)
+            and math.prod(lhs.shape[1:4]) >= WINOGRAD_MIN_VOXELS
+            and (not _use_output_products(rhs.shape)
+                 or rhs.shape[3] >= WINOGRAD_THIN_MIN_IN))
 
 
 def _use_kernel_grad_products(rhs_shape) -> bool:
@@ -336,10 +338,9 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
     pads = _pads(lhs, rhs, padding)
     if _use_fft(lhs, rhs, pads, preferred_element_type):
         return fft_conv.conv3d_fft(lhs, rhs, pads)
-    products = _use_output_products(rhs.shape)
-    if (custom_backward and (not products or rhs.shape[3] >= WINOGRAD_THIN_MIN_IN)
-            and _use_winograd(lhs, rhs, pads, preferred_element_type)):
+    if custom_backward and _use_winograd(lhs, rhs, pads, preferred_element_type):
         return winograd.conv3x3(lhs, rhs, winograd.tiles_for(lhs.shape, WINOGRAD_TILE4_MAX_PAD))
+    products = _use_output_products(rhs.shape)
     if custom_backward:
         fn = _output_products if products else _conv
     else:
