@@ -80,7 +80,8 @@ def test_block_structure_and_remat(getkey):
     opts = (("bucket_size", 4),)
     x = jax.random.normal(getkey(), (16, 8))
     block = mattn.SinkhornTransformerBlock(8, 2, attention_options=opts)
-    params = block.init(jax.random.key(0), x, deterministic=True)
+    # Jitted throughout: eager init/apply dispatch the op's many small ops one by one.
+    params = jax.jit(lambda k: block.init(k, x, deterministic=True))(jax.random.key(0))
     p = params["params"]
 
     def ln(t, s):
@@ -88,17 +89,19 @@ def test_block_structure_and_remat(getkey):
         return (t - mu) / jnp.sqrt(var + 1e-5) * s["scale"][None] + s["bias"][None]
 
     attn = mattn.SinkhornSelfAttention(8, 2, attention_options=opts)
-    h = x + attn.apply({"params": p["attn"]}, ln(x, p["attn_norm"]), deterministic=True)
+    h = x + jax.jit(lambda p, t: attn.apply(p, t, deterministic=True))(
+        {"params": p["attn"]}, ln(x, p["attn_norm"]))
     f = ln(h, p["ff_norm"]) @ p["ff_in"]["kernel"] + p["ff_in"]["bias"][None]
     f = 0.5 * f * (1 + jax.scipy.special.erf(f / jnp.sqrt(2.0)))  # exact GELU
     expected = h + f @ p["ff_out"]["kernel"] + p["ff_out"]["bias"][None]
-    np.testing.assert_allclose(block.apply(params, x, deterministic=True), expected, atol=1e-5)
+    out = jax.jit(lambda p: block.apply(p, x, deterministic=True))(params)
+    np.testing.assert_allclose(out, expected, atol=1e-5)
 
     plain = mattn.SinkhornTransformer(2, 8, 2, attention_options=opts)
     remat = mattn.SinkhornTransformer(2, 8, 2, attention_options=opts, remat=True)
-    tparams = plain.init(jax.random.key(1), x, deterministic=True)
+    tparams = jax.jit(lambda k: plain.init(k, x, deterministic=True))(jax.random.key(1))
     assert jax.tree.structure(tparams) == jax.tree.structure(
-        remat.init(jax.random.key(1), x, deterministic=True)
+        jax.eval_shape(lambda k: remat.init(k, x, deterministic=True), jax.random.key(1))
     )
     rngs = {"gumbel": getkey()}
     loss = lambda m: lambda p: jnp.sum(m.apply(p, x, deterministic=False, rngs=rngs) ** 2)  # noqa
@@ -154,16 +157,18 @@ def test_single_example_batch_equals_vmapped_path(getkey):
     def one(q, k, v, key):
         return att.sinkhorn_attention(q, k, v, bucket_size=4, key=key)
 
-    np.testing.assert_allclose(mattn.per_example(one, q, k, v, keys),
-                               jax.vmap(one)(q, k, v, keys), atol=1e-6)
+    # Jitted: eagerly, the op's many small ops would each dispatch (and compile) alone.
+    ours = jax.jit(lambda *a: mattn.per_example(one, *a))
+    vmapped = jax.jit(jax.vmap(one))
+    np.testing.assert_allclose(ours(q, k, v, keys), vmapped(q, k, v, keys), atol=1e-6)
     q2, k2, v2 = (jnp.concatenate([t, t]) for t in (q, k, v))
     keys2 = jnp.concatenate([keys, keys])
-    np.testing.assert_allclose(mattn.per_example(one, q2, k2, v2, keys2),
-                               jax.vmap(one)(q2, k2, v2, keys2), atol=1e-6)
+    np.testing.assert_allclose(ours(q2, k2, v2, keys2), vmapped(q2, k2, v2, keys2), atol=1e-6)
     det = lambda q, k, v, key: att.sinkhorn_attention(q, k, v, bucket_size=4,  # noqa: E731
                                                       noise=False)
-    np.testing.assert_allclose(mattn.per_example(det, q, k, v, None),
-                               jax.vmap(det, in_axes=(0, 0, 0, None))(q, k, v, None), atol=1e-6)
+    np.testing.assert_allclose(
+        jax.jit(lambda *a: mattn.per_example(det, *a, None))(q, k, v),
+        jax.jit(jax.vmap(det, in_axes=(0, 0, 0, None)))(q, k, v, None), atol=1e-6)
 
 
 def test_gelu_is_the_exact_erf_gelu():

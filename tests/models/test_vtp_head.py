@@ -206,11 +206,14 @@ def test_output_scale_init_starts_the_soft_argmax_near_the_cube_centre():
     cubes, _ = _blob_batch(grid, 4, jax.random.key(3))
     valid = jnp.ones(4, bool)
     dist = {}
+    # Jitted: eager init and apply dispatch the head's hundreds of ops one by one.
+    apply = jax.jit(lambda v: vtp_head_preset("cpu-tiny", J).apply(
+        v, cubes, valid, train=True, mutable=["batch_stats"],
+        rngs={"dropout": jax.random.key(5), "gumbel": jax.random.key(6)}))
     for scale in (1.0, 0.01):
         head = vtp_head_preset("cpu-tiny", J, output_scale_init=scale)
-        variables = head.init(jax.random.key(4), cubes, valid, train=False)
-        vol, _ = head.apply(variables, cubes, valid, train=True, mutable=["batch_stats"],
-                            rngs={"dropout": jax.random.key(5), "gumbel": jax.random.key(6)})
+        variables = jax.jit(lambda k: head.init(k, cubes, valid, train=False))(jax.random.key(4))
+        vol, _ = apply(variables)  # the scale lives in the variables: one compile
         joints = jax.vmap(lambda v: soft_argmax(v.transpose(3, 0, 1, 2), grid))(vol)
         dist[scale] = float(jnp.mean(jnp.linalg.norm(joints, axis=-1)))  # from the centre
         bn = variables["params"]["Conv3DBlock_3"]["MaskedBatchNorm_0"]["scale"]
@@ -223,12 +226,14 @@ def test_bfloat16_matmuls_keep_parameters_and_stay_close_to_float32():
     cubes, _ = _blob_batch(grid, 2, jax.random.key(3))
     valid = jnp.ones(2, bool)
     heads = {d: vtp_head_preset("cpu-tiny", J, matmul_dtype=d) for d in ("float32", "bfloat16")}
-    variables = heads["float32"].init(jax.random.key(4), cubes, valid, train=False)
+    variables = jax.jit(lambda k: heads["float32"].init(k, cubes, valid, train=False))(
+        jax.random.key(4))
     shapes = jax.eval_shape(lambda: heads["bfloat16"].init(jax.random.key(4), cubes, valid,
                                                            train=False))
     assert jax.tree.structure(shapes) == jax.tree.structure(variables)
     assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(shapes))
-    vol = {d: h.apply(variables, cubes, valid, train=False) for d, h in heads.items()}
+    vol = {d: jax.jit(lambda v, h=h: h.apply(v, cubes, valid, train=False))(variables)
+           for d, h in heads.items()}
     scale = float(jnp.abs(vol["float32"]).max())
     err = float(jnp.abs(vol["bfloat16"] - vol["float32"]).max())
     assert 0.0 < err <= 0.02 * scale, (err, scale)  # rounded, and only by bf16 rounding

@@ -27,7 +27,7 @@ import orbax.checkpoint as ocp
 
 from vtp_jax.training import checkpointing, guard, parallel
 from vtp_jax.training.metrics_log import MetricsWriter
-from vtp_jax.training.state import TrainState, abstract_train_state, create_train_state
+from vtp_jax.training.state import TrainState, run_init, trace_train_state
 
 
 # loss_fn(params, batch_stats, batch, key, step) -> (loss, (new_batch_stats, metrics))
@@ -162,10 +162,11 @@ def train(
     if config is not None and jax.process_index() == 0:
         checkpointing.save_config(workdir, config)
 
-    abstract = abstract_train_state(init_fn, tx, key=init_key, sharding=replicated)
+    init = trace_train_state(init_fn, tx, key=init_key, sharding=replicated)
+    abstract = init.out_info  # TrainState of ShapeDtypeStructs (replicated)
     restored = checkpointing.restore_latest(workdir, abstract.to_dict())
     if restored is None:
-        state = create_train_state(init_fn, tx, key=init_key, sharding=replicated)
+        state = run_init(init, init_key)
     else:
         state = TrainState.from_dict(restored[0])
         # A warning so it shows at the default (quiet) verbosity of train.py.

@@ -101,6 +101,45 @@ def abstract_train_state(
     )
 
 
+def trace_train_state(
+    init_fn: InitFn,
+    tx: optax.GradientTransformation,
+    *,
+    key: jax.Array,
+    sharding: jax.sharding.Sharding | None = None,
+) -> jax.stages.Traced:
+    """The jitted state initialisation, traced once: its ``out_info`` is the abstract state
+    (the checkpoint restore target, shardings attached) and :func:`run_init` compiles and
+    runs it. One trace serves both (tracing the model costs seconds; a train start that
+    restores needs only the shapes).
+
+    Args:
+        init_fn: ``init_fn(key) -> variables``.
+        tx: the optimiser.
+        key: typed PRNG key (only its shape matters for the trace).
+        sharding: sharding of every leaf (default: the first device).
+
+    Returns:
+        A ``jax.stages.Traced`` of ``key -> TrainState``.
+    """
+    if sharding is None:
+        sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    # One sharding is a prefix of the whole output tree: every leaf is created where it
+    # lives (no host round trip).
+    init = jax.jit(lambda k: _init_state(init_fn, tx, k), out_shardings=sharding)
+    return init.trace(key)
+
+
+def run_init(traced: jax.stages.Traced, key: jax.Array) -> TrainState:
+    """Compiles and runs a :func:`trace_train_state` program for ``key``."""
+    # Runs once, so it is compiled without LLVM's optimisations: the initialisers' unrolled
+    # threefry rounds made it the slowest program to compile (29 s against 3.5 s for the
+    # smoke model on a 2-core CPU) while running in milliseconds either way. The random
+    # bits are the same (threefry is integer arithmetic); a normal initialiser's erfinv
+    # can differ in the last bit.
+    return traced.lower().compile(INIT_COMPILER_OPTIONS)(key)
+
+
 def create_train_state(
     init_fn: InitFn,
     tx: optax.GradientTransformation,
@@ -109,9 +148,6 @@ def create_train_state(
     sharding: jax.sharding.Sharding | None = None,
 ) -> TrainState:
     """Initialises the state under ``jit``, placing every leaf directly with ``sharding``.
-
-    The shapes come from ``jax.eval_shape`` first so the output shardings can be given to
-    ``jit`` (the parameters are created where they live; no host round trip).
 
     Args:
         init_fn: ``init_fn(key) -> variables``.
@@ -122,17 +158,7 @@ def create_train_state(
     Returns:
         The initial ``TrainState`` (step 0, counters 0).
     """
-    abstract = jax.eval_shape(lambda k: _init_state(init_fn, tx, k), key)
-    if sharding is None:
-        sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-    out_shardings = jax.tree.map(lambda _: sharding, abstract)
-    init = jax.jit(lambda k: _init_state(init_fn, tx, k), out_shardings=out_shardings)
-    # Runs once, so it is compiled without LLVM's optimisations: the initialisers' unrolled
-    # threefry rounds made it the slowest program to compile (29 s against 3.5 s for the
-    # smoke model on a 2-core CPU) while running in milliseconds either way. The random
-    # bits are the same (threefry is integer arithmetic); a normal initialiser's erfinv
-    # can differ in the last bit.
-    return init.lower(key).compile(INIT_COMPILER_OPTIONS)(key)
+    return run_init(trace_train_state(init_fn, tx, key=key, sharding=sharding), key)
 
 
 # XLA debug options for programs that run once (``create_train_state``).
