@@ -104,8 +104,9 @@ def torch_matmul_flops(*, runs: int = 3, n: int = MATMUL_N) -> float:
 
 def add_conv_path_flags(parser) -> None:
     """``--no-winograd`` (the JAX convolutions without Winograd), ``--winograd-f2``
-    (Winograd tiles of 2 on every axis, no F(4, 3)) and ``--no-fft`` (large kernels
-    unfolded): the before/afters of ``vtp_jax/ops/winograd.py`` and ``fft_conv.py``;
+    (Winograd tiles of 2 on every axis, no F(4, 3)), ``--no-fft`` (large kernels
+    unfolded) and ``--rewrite-convs`` (which backends get conv3d's rewrites): the
+    before/afters of ``vtp_jax/ops/conv3d.py``, ``winograd.py`` and ``fft_conv.py``;
     ``apply_conv_path_flags(args)`` after parsing."""
     parser.add_argument("--no-winograd", action="store_true",
                         help="JAX convolutions without Winograd (vtp_jax/ops/winograd.py)")
@@ -114,6 +115,11 @@ def add_conv_path_flags(parser) -> None:
     parser.add_argument("--no-fft", action="store_true",
                         help="large kernels unfolded, not through the FFT "
                              "(vtp_jax/ops/fft_conv.py)")
+    parser.add_argument("--rewrite-convs", choices=("auto", "always", "never"),
+                        default="auto",
+                        help="conv3d's rewrites on the CPU only (auto, the default), on "
+                             "every backend (always: compare them with cuDNN on a GPU), or "
+                             "nowhere (never: XLA's own convs)")
 
 
 def apply_conv_path_flags(args) -> None:
@@ -125,6 +131,20 @@ def apply_conv_path_flags(args) -> None:
         conv3d.WINOGRAD_TILE4_MAX_PAD = 0.0
     if args.no_fft:
         conv3d.FFT_MIN_TAPS = 10 ** 9
+    if args.rewrite_convs != "auto":
+        conv3d.REWRITE_BACKENDS = ("cpu", "gpu", "tpu") if args.rewrite_convs == "always" \
+            else ()
+
+
+def conv_paths() -> dict:
+    """conv3d's dispatch settings in force (what ``apply_conv_path_flags`` set), for the
+    JSON of a run."""
+    from vtp_jax.ops import conv3d
+
+    return {"rewrite_backends": list(conv3d.REWRITE_BACKENDS),
+            "winograd_min_channels": conv3d.WINOGRAD_MIN_CHANNELS,
+            "winograd_tile4_max_pad": conv3d.WINOGRAD_TILE4_MAX_PAD,
+            "fft_min_taps": conv3d.FFT_MIN_TAPS}
 
 
 def load_average() -> str:

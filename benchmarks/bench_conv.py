@@ -125,6 +125,7 @@ def main(argv=None):
         print(f"| {name} | " + " | ".join(cells) + " |", flush=True)
     if args.json:
         results["load_average_after"] = _timing.load_average()
+        results["conv_paths"] = _timing.conv_paths()
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(results, indent=2))
         print(f"wrote {args.json}")

@@ -286,6 +286,7 @@ def main():
             "versions": versions, "platform": platform.platform(), "cpu_count": _cpu_count(),
             "load_average_before": load_before, "load_average_after": _timing.load_average(),
             "matmul_flops_per_s": peaks, "runs": args.runs, "warmup": args.warmup,
+            "conv_paths": _timing.conv_paths(),
             "results": results}, indent=2))
         print(f"wrote {args.json}")
 

@@ -222,6 +222,7 @@ def main():
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({
             "jax": jax.__version__, "device": str(jax.devices()[0]),
+            "conv_paths": _timing.conv_paths(),
             "load_average_before": load_before, "load_average_after": _timing.load_average(),
             "rss_peak_mb": _timing.peak_rss_mb(), "runs": args.runs, "results": results},
             indent=2))

@@ -198,3 +198,34 @@ def test_thin_output_convs_take_winograd_from_128_inputs(getkey, c, winograd_exp
     want = _reference(x, w, "SAME")
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4,
                                atol=5e-5 * float(jnp.max(jnp.abs(want))))
+
+
+def _conv_spatial_dims(fn, *args) -> list[int]:
+    """Spatial rank of every convolution in ``fn``'s lowered program (2: a rewrite's
+    2D conv, 3: XLA's own 3D conv)."""
+    text = jax.jit(fn).lower(*args).as_text()
+    return [line.split("dim_numbers = [b, ")[1].split(", f]")[0].count(",") + 1
+            for line in text.splitlines() if "stablehlo.convolution" in line]
+
+
+def test_rewrites_only_on_listed_backends(getkey, monkeypatch):
+    """On a backend outside REWRITE_BACKENDS (an accelerator) the conv is XLA's own, bit
+    for bit and with autodiff's gradients; on the CPU it is rewritten."""
+    x = jax.random.normal(getkey(), (1, 6, 5, 4, 3))
+    w = jax.random.normal(getkey(), (3, 3, 3, 3, 4))
+    assert jax.default_backend() == "cpu" and conv3d_ops.rewrites_apply()
+    # A fresh function per trace: jit caches traces per function, and the switch is read
+    # when the conv is traced.
+    conv = lambda: lambda x, w: conv_general_dilated(x, w, (1, 1, 1), "SAME",  # noqa: E731
+                                                     dimension_numbers=DN)
+    assert 3 not in _conv_spatial_dims(conv(), x, w)  # the unfold's 2D conv
+    monkeypatch.setattr(conv3d_ops, "REWRITE_BACKENDS", ("gpu", "tpu"))
+    assert not conv3d_ops.rewrites_apply()
+    assert _conv_spatial_dims(conv(), x, w) == [3]
+    want = lax.conv_general_dilated(x, w, (1, 1, 1), "SAME", dimension_numbers=DN)
+    np.testing.assert_array_equal(np.asarray(jax.jit(conv())(x, w)), np.asarray(want))
+    loss = lambda f: lambda x, w: jnp.sum(f(x, w) ** 2)  # noqa: E731
+    ref = lambda x, w: lax.conv_general_dilated(x, w, (1, 1, 1), "SAME",  # noqa: E731
+                                                dimension_numbers=DN)
+    for got, exp in zip(jax.grad(loss(conv()), (0, 1))(x, w), jax.grad(loss(ref), (0, 1))(x, w)):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(exp))

@@ -41,6 +41,14 @@ Kernels of at least 5x5x5 taps (V2V's 7x7x7 front conv) run through the FFT
 instead of k^3 per voxel; autodiff's backward, forward mode included) while the
 kernel's spectrum stays small (``FFT_MIN_TAPS``, ``FFT_MAX_SPECTRUM_BYTES``).
 
+These rewrites are tuned for CPUs: on other backends (GPU, TPU: XLA's own convolutions
+call cuDNN or the TPU's matrix units, and the rewrites' many small ops would only add
+launches and memory) ``conv_general_dilated`` is ``lax.conv_general_dilated`` unless the
+backend is listed in ``REWRITE_BACKENDS``. The backend is ``jax.default_backend()`` when
+the conv is traced: a CPU run on a machine with an accelerator should set
+``JAX_PLATFORMS=cpu`` to get the rewrites. (Unmeasured on accelerators here; add "gpu"
+to ``REWRITE_BACKENDS`` to compare.)
+
 The result is the same convolution (same kernel layout and values): only the order of
 the floating-point sums (and, for Winograd and the FFT, float32 round-off) differs. Only
 the case the models use is rewritten (NDHWC / DHWIO, stride 1, no dilation, one feature
@@ -106,6 +114,16 @@ WINOGRAD_THIN_MIN_IN = 128
 # k5 32 -> 32 at 16^3 34 / 92 -> 18 / 50 ms.
 FFT_MIN_TAPS = 125
 FFT_MAX_SPECTRUM_BYTES = 2 ** 30
+
+
+# Backends (``jax.default_backend()`` names) on which the rewrites above replace XLA's
+# own 3D convolution; elsewhere conv_general_dilated is lax.conv_general_dilated.
+REWRITE_BACKENDS = ("cpu",)
+
+
+def rewrites_apply() -> bool:
+    """Whether ``conv_general_dilated`` rewrites convolutions on the default backend."""
+    return jax.default_backend() in REWRITE_BACKENDS
 
 
 def _use_fft(lhs, rhs, pads, preferred_element_type) -> bool:
@@ -316,7 +334,8 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
                          batch_group_count=1, precision=None, preferred_element_type=None,
                          *, custom_backward: bool = True):
     """``lax.conv_general_dilated`` with the NDHWC stride-1 case run as an unfolded 2D
-    conv (and, with ``custom_backward``, the module doc's backward).
+    conv (and, with ``custom_backward``, the module doc's backward), on the backends of
+    ``REWRITE_BACKENDS`` (elsewhere: ``lax.conv_general_dilated`` itself).
 
     Note: B batch, X Y Z spatial, C input and O output channels.
 
@@ -328,8 +347,9 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
       [B, X', Y', Z', O], identical in layout and (up to summation order) in value to
       ``lax.conv_general_dilated``.
     """
-    if not _fast_case(lhs, rhs, window_strides, lhs_dilation, rhs_dilation,
-                      dimension_numbers, feature_group_count, batch_group_count):
+    if not (rewrites_apply() and _fast_case(lhs, rhs, window_strides, lhs_dilation,
+                                            rhs_dilation, dimension_numbers,
+                                            feature_group_count, batch_group_count)):
         return lax.conv_general_dilated(
             lhs, rhs, window_strides, padding, lhs_dilation=lhs_dilation,
             rhs_dilation=rhs_dilation, dimension_numbers=dimension_numbers,
