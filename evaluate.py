@@ -44,9 +44,10 @@ flags.mark_flags_as_required(["checkpoint"])
 def main(argv):
     del argv
 
-    from vtp_jax import evaluation
+    from vtp_jax import evaluation, host_memory
     from vtp_jax.training import checkpointing, experiment
 
+    host_memory.keep_freed_host_memory()  # XLA's per-frame buffers: no page faults anew
     if not FLAGS["verbosity"].present:  # orbax logs every restore at INFO
         logging.set_verbosity(logging.WARNING)
 

@@ -136,6 +136,22 @@ def apply_conv_path_flags(args) -> None:
             else ()
 
 
+def add_host_memory_flag(parser) -> None:
+    """``--default-malloc``: glibc's default mmap policy instead of
+    ``vtp_jax.host_memory.keep_freed_host_memory`` (which a run applies to both
+    frameworks: they share the process); ``apply_host_memory_flag(args)`` after parsing
+    returns whether the kept-heap policy is in force."""
+    parser.add_argument("--default-malloc", action="store_true",
+                        help="glibc's default malloc policy (big blocks mapped anew on "
+                             "every allocation), not vtp_jax.host_memory's kept heap")
+
+
+def apply_host_memory_flag(args) -> bool:
+    from vtp_jax import host_memory
+
+    return False if args.default_malloc else host_memory.keep_freed_host_memory()
+
+
 def conv_paths() -> dict:
     """conv3d's dispatch settings in force (what ``apply_conv_path_flags`` set), for the
     JSON of a run."""

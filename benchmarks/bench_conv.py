@@ -107,8 +107,11 @@ def main(argv=None):
     parser.add_argument("--runs", type=int, default=7)
     parser.add_argument("--json", type=pathlib.Path)
     _timing.add_conv_path_flags(parser)
+    _timing.add_host_memory_flag(parser)
     args = parser.parse_args(argv)
     _timing.apply_conv_path_flags(args)
+    kept_heap = _timing.apply_host_memory_flag(args)
+    print(f"host memory: {'kept heap (vtp_jax.host_memory)' if kept_heap else 'glibc default'}")
     columns = list(JAX_PATHS) + (["torch"] if args.torch else [])
     print("| conv | " + " | ".join(f"{c} fwd / fwd+bwd ms" for c in columns) + " |")
     print("|---|" + "---|" * len(columns))
@@ -125,7 +128,7 @@ def main(argv=None):
         print(f"| {name} | " + " | ".join(cells) + " |", flush=True)
     if args.json:
         results["load_average_after"] = _timing.load_average()
-        results["conv_paths"] = _timing.conv_paths()
+        results["conv_paths"], results["kept_heap"] = _timing.conv_paths(), kept_heap
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(results, indent=2))
         print(f"wrote {args.json}")

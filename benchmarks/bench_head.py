@@ -252,9 +252,12 @@ def main():
                         help="JAX head's Dense products (VTPHead.matmul_dtype); torch stays "
                              "float32")
     _timing.add_conv_path_flags(parser)
+    _timing.add_host_memory_flag(parser)
     parser.add_argument("--json", type=pathlib.Path, default=None)
     args = parser.parse_args()
     _timing.apply_conv_path_flags(args)
+    kept_heap = _timing.apply_host_memory_flag(args)
+    print(f"host memory: {'kept heap (vtp_jax.host_memory)' if kept_heap else 'glibc default'}")
     if args.runs < 1 or args.batch < 1:
         parser.error("--runs and --batch must be >= 1")
 
@@ -286,7 +289,7 @@ def main():
             "versions": versions, "platform": platform.platform(), "cpu_count": _cpu_count(),
             "load_average_before": load_before, "load_average_after": _timing.load_average(),
             "matmul_flops_per_s": peaks, "runs": args.runs, "warmup": args.warmup,
-            "conv_paths": _timing.conv_paths(),
+            "conv_paths": _timing.conv_paths(), "kept_heap": kept_heap,
             "results": results}, indent=2))
         print(f"wrote {args.json}")
 

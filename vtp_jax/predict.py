@@ -62,6 +62,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from vtp_jax import host_memory
 from vtp_jax.data import detections as det_lib
 from vtp_jax.data import rig_checks
 from vtp_jax.data.calibration import CalibrationError
@@ -608,6 +609,7 @@ def main(argv=None) -> int:
     if args.video and not args.viz:
         parser.error("--video needs --viz DIR")
     warnings.simplefilter("default", det_lib.DetectionsWarning)
+    host_memory.keep_freed_host_memory()  # XLA's per-frame buffers: no page faults anew
     try:
         pred = run_prediction(
             args.checkpoint, args.calibration, args.detections,
