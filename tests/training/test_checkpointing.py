@@ -125,3 +125,20 @@ def test_save_config_json(tmp_path):
     with pytest.warns(UserWarning, match="config differs"):
         checkpointing.save_config(tmp_path, config)
     assert json.loads(path.read_text())["lr"] == 2e-4
+
+
+def test_one_init_trace_gives_the_restore_target_and_the_state():
+    """trace_train_state's out_info is the abstract state (the restore target) and
+    run_init gives the same state as create_train_state."""
+    from vtp_jax.training.state import run_init, trace_train_state
+
+    tx = optim.make_optimizer()
+    key = jax.random.key(0)
+    traced = trace_train_state(toy.init_fn, tx, key=key)
+    abstract = abstract_train_state(toy.init_fn, tx, key=key)
+    assert jax.tree.structure(traced.out_info) == jax.tree.structure(abstract)
+    for got, want in zip(jax.tree.leaves(traced.out_info), jax.tree.leaves(abstract)):
+        assert (got.shape, got.dtype) == (want.shape, want.dtype)
+    for got, want in zip(jax.tree.leaves(run_init(traced, key)),
+                         jax.tree.leaves(create_train_state(toy.init_fn, tx, key=key))):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
