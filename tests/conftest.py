@@ -149,6 +149,26 @@ def _file_lock(path: pathlib.Path):
             fcntl.flock(handle, fcntl.LOCK_UN)
 
 
+def _smoke_run(tmp_path_factory) -> tuple[pathlib.Path, dict]:
+    """Trains the shared 3-step smoke run once per pytest run (see ``smoke_run``)."""
+    from configs import smoke
+    from vtp_jax.training import experiment
+
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = tmp_path_factory.getbasetemp().parent  # this run's, shared by its workers
+    else:
+        root = tmp_path_factory.getbasetemp() / "shared"
+        root.mkdir(exist_ok=True)
+    workdir, done = root / "smoke_run_3_steps", root / "smoke_run_3_steps.json"
+    with _file_lock(root / "smoke_run_3_steps.lock"):
+        if not done.is_file():
+            result = experiment.train_and_evaluate(smoke.get_config("steps=3"), workdir)
+            tmp = done.with_suffix(".tmp")
+            tmp.write_text(json.dumps(result))
+            tmp.replace(done)
+    return workdir, json.loads(done.read_text())
+
+
 @pytest.fixture(scope="session")
 def smoke_run(tmp_path_factory):
     """``(workdir, final evaluation dict)`` of one 3-step ``configs/smoke.py`` run, shared by
@@ -158,18 +178,15 @@ def smoke_run(tmp_path_factory):
     ask trains the run under a file lock and the others wait for it, instead of each
     tracing and training the same model again (the most expensive fixture of the suite).
     """
-    from configs import smoke
-    from vtp_jax.training import experiment
+    return _smoke_run(tmp_path_factory)
 
-    if os.environ.get("PYTEST_XDIST_WORKER"):
-        root = tmp_path_factory.getbasetemp().parent  # this run's, shared by its workers
-    else:
-        root = tmp_path_factory.mktemp("shared")
-    workdir, done = root / "smoke_run_3_steps", root / "smoke_run_3_steps.json"
-    with _file_lock(root / "smoke_run_3_steps.lock"):
-        if not done.is_file():
-            result = experiment.train_and_evaluate(smoke.get_config("steps=3"), workdir)
-            tmp = done.with_suffix(".tmp")
-            tmp.write_text(json.dumps(result))
-            tmp.replace(done)
-    return workdir, json.loads(done.read_text())
+
+@pytest.fixture(scope="session", autouse=True)
+def _smoke_run_first_on_gw0(request, tmp_path_factory):
+    """Under xdist, worker gw0 trains the smoke run before its first test when any
+    collected test needs it: the files that use it (test_end_to_end, test_predict) come
+    up together late in the run, and the worker that would wait for it (45 s idle with a
+    cold compilation cache) finds it done instead."""
+    if os.environ.get("PYTEST_XDIST_WORKER") == "gw0" and any(
+            "smoke_run" in getattr(item, "fixturenames", ()) for item in request.session.items):
+        _smoke_run(tmp_path_factory)
