@@ -140,7 +140,7 @@ def add_host_memory_flag(parser) -> None:
     """``--default-malloc``: glibc's default mmap policy instead of
     ``vtp_jax.host_memory.keep_freed_host_memory`` (which a run applies to both
     frameworks: they share the process); ``apply_host_memory_flag(args)`` after parsing
-    returns whether the kept-heap policy is in force."""
+    prints and returns whether the kept-heap policy is in force."""
     parser.add_argument("--default-malloc", action="store_true",
                         help="glibc's default malloc policy (big blocks mapped anew on "
                              "every allocation), not vtp_jax.host_memory's kept heap")
@@ -149,7 +149,9 @@ def add_host_memory_flag(parser) -> None:
 def apply_host_memory_flag(args) -> bool:
     from vtp_jax import host_memory
 
-    return False if args.default_malloc else host_memory.keep_freed_host_memory()
+    kept_heap = False if args.default_malloc else host_memory.keep_freed_host_memory()
+    print(f"host memory: {'kept heap (vtp_jax.host_memory)' if kept_heap else 'glibc default'}")
+    return kept_heap
 
 
 def conv_paths() -> dict:

@@ -111,7 +111,6 @@ def main(argv=None):
     args = parser.parse_args(argv)
     _timing.apply_conv_path_flags(args)
     kept_heap = _timing.apply_host_memory_flag(args)
-    print(f"host memory: {'kept heap (vtp_jax.host_memory)' if kept_heap else 'glibc default'}")
     columns = list(JAX_PATHS) + (["torch"] if args.torch else [])
     print("| conv | " + " | ".join(f"{c} fwd / fwd+bwd ms" for c in columns) + " |")
     print("|---|" + "---|" * len(columns))

@@ -257,7 +257,6 @@ def main():
     args = parser.parse_args()
     _timing.apply_conv_path_flags(args)
     kept_heap = _timing.apply_host_memory_flag(args)
-    print(f"host memory: {'kept heap (vtp_jax.host_memory)' if kept_heap else 'glibc default'}")
     if args.runs < 1 or args.batch < 1:
         parser.error("--runs and --batch must be >= 1")
 

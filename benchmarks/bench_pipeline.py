@@ -191,7 +191,6 @@ def main():
     args = parser.parse_args()
     _timing.apply_conv_path_flags(args)
     kept_heap = _timing.apply_host_memory_flag(args)
-    print(f"host memory: {'kept heap (vtp_jax.host_memory)' if kept_heap else 'glibc default'}")
     presets = list(args.preset) + (["paper"] if args.big and "paper" not in args.preset else [])
     if args.framework != "jax":
         import torch

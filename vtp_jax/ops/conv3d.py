@@ -47,7 +47,9 @@ launches and memory) ``conv_general_dilated`` is ``lax.conv_general_dilated`` un
 backend is listed in ``REWRITE_BACKENDS``. The backend is ``jax.default_backend()`` when
 the conv is traced: a CPU run on a machine with an accelerator should set
 ``JAX_PLATFORMS=cpu`` to get the rewrites. (Unmeasured on accelerators here; add "gpu"
-to ``REWRITE_BACKENDS`` to compare.)
+to ``REWRITE_BACKENDS`` to compare.) ``conv_general_dilated_in("bfloat16")``'s matrix
+products for convs of ``MATMUL_MIN_CHANNELS`` channels are the mixed-precision choice,
+not a CPU rewrite: they run on every backend.
 
 The result is the same convolution (same kernel layout and values): only the order of
 the floating-point sums (and, for Winograd and the FFT, float32 round-off) differs. Only
