@@ -88,8 +88,23 @@ CASES = {
 }
 
 
+@pytest.fixture
+def force_groups(monkeypatch):
+    """Makes ``sinkhorn_attention`` compute its query buckets in ``groups`` groups on this
+    backend whatever the size (the default applies them from 16 MFLOP up)."""
+
+    def force(groups):
+        monkeypatch.setattr(att, "QUERY_GROUPS", {jax.default_backend(): groups})
+        monkeypatch.setattr(att, "QUERY_GROUPS_MIN_FLOPS", 0)
+
+    return force
+
+
+@pytest.mark.parametrize("groups", [1, 3])
 @pytest.mark.parametrize("case", sorted(CASES))
-def test_matches_numpy_library_port(getkey, case):
+def test_matches_numpy_library_port(getkey, force_groups, case, groups):
+    # 3 groups of 4 buckets: uneven (1, 1, 2), and with top-k two sorted buckets each.
+    force_groups(groups)
     opts = dict(CASES[case])
     q, k, v = qkv(getkey, length=16, heads=2, dim=4, scale=2.0)
     key, n = getkey(), 4
@@ -199,6 +214,45 @@ def test_jit_vmap_and_keys(getkey):
     np.testing.assert_array_equal(fn(qs[0], ks[0], vs[0], keys[0]), loop[0])
     other = fn(qs[0], ks[0], vs[0], keys[1])
     assert float(jnp.abs(other - loop[0]).max()) > 1e-4
+
+
+def test_query_groups_policy():
+    # cpu-small (2 heads, 64 buckets of 64 queries, 128 keys, D 32): 67 MFLOP of logits.
+    assert att.query_groups(2, 64, 64, 128, 32, backend="cpu") == 16
+    # cpu-tiny (16 buckets of 32, 64 keys, D 16): 2 MFLOP, not worth the extra thunks.
+    assert att.query_groups(2, 16, 32, 64, 16, backend="cpu") == 1
+    assert att.query_groups(2, 64, 64, 128, 32, backend="gpu") == 1
+    assert att.query_groups(4, 10, 1000, 2000, 64, backend="cpu") == 10  # <= buckets
+
+
+def test_default_groups_equal_one_group_under_jit_vmap_grad(getkey, force_groups):
+    # A size the default policy groups on the CPU (2 heads, 64 buckets of 32, D 32: 17
+    # MFLOP of logits), against one group: same values and gradients, vmapped and jitted.
+    qs, ks, vs = (jax.random.normal(getkey(), (2, 2048, 2, 32)) for _ in range(3))
+    keys = jax.random.split(getkey(), 2)
+    if jax.default_backend() == "cpu":
+        assert att.query_groups(2, 64, 32, 64, 32) == 16
+
+    def loss(q, k, v, key):
+        return jnp.sum(jnp.sin(att.sinkhorn_attention(q, k, v, bucket_size=32, key=key)))
+
+    got = jax.jit(jax.vmap(jax.value_and_grad(loss, argnums=(0, 1, 2))))(qs, ks, vs, keys)
+    force_groups(1)
+    want = jax.jit(jax.vmap(jax.value_and_grad(loss, argnums=(0, 1, 2))))(qs, ks, vs, keys)
+    for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_grouped_grads_float64(getkey, force_groups):
+    force_groups(3)
+    base = [np.asarray(t) for t in qkv(getkey, length=8, heads=1, dim=2)]
+    with jax.enable_x64(True):
+        q, k, v = (jnp.asarray(t, jnp.float64) for t in base)
+        for opts in (dict(key=getkey()), dict(noise=False, value_fix=True),
+                     dict(non_permutative=True, n_top_buckets=2)):
+            fn = jax.jit(
+                lambda a, b, c, o=opts: att.sinkhorn_attention(a, b, c, bucket_size=2, **o))
+            check_grads(fn, (q, k, v), order=1, modes=("fwd", "rev"), atol=1e-4, rtol=1e-4)
 
 
 def test_grads_float64(getkey):

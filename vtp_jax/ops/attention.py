@@ -21,6 +21,18 @@ from vtp_jax.ops import sinkhorn as sk
 
 SORT_NETS = ("attention", "simple")
 
+# Query-bucket groups of the Sinkhorn bucket attention, per backend
+# (``jax.default_backend()``). XLA's CPU runtime runs one batched dot on one thread, and
+# its thunk executor hands ready work to a second worker only when more than 8 thunks
+# are ready at once (``kSplitThreshold`` in xla/backends/cpu/runtime/thunk.h). The
+# attention of different query buckets is independent, so written as 16 groups of
+# buckets it runs on two cores: cpu-small's head 7 % faster forward, 12 % per training
+# step (benchmarks/RESULTS.md, session 10). Groups only pay for their extra thunks
+# above ``QUERY_GROUPS_MIN_FLOPS`` of logits work per sequence (cpu-tiny's 2 MFLOP ran
+# its training step slower grouped); other backends run one group.
+QUERY_GROUPS = {"cpu": 16}
+QUERY_GROUPS_MIN_FLOPS = 16e6
+
 
 def _check_qkv(name: str, q: jax.Array, k: jax.Array, v: jax.Array) -> None:
     if q.ndim != 3 or k.shape != q.shape or v.shape != q.shape:
@@ -229,16 +241,10 @@ def sinkhorn_attention(
             perm = sk.hard_from_soft(perm)
     perm = perm.astype(k.dtype)
 
-    # Soft-sort whole buckets, one batched GEMM per head: [U, N] @ [N, T*D]. The bug only
-    # exists on the n_sortcut = 0 path; the n_sortcut path always sorts the values.
-    if value_fix or n_sortcut:
+    if n_sortcut:
+        # The n_sortcut path always sorts the values (the bug exists only without it).
         kv_sorted = jnp.einsum("hum,hmtd->hutd", perm, jnp.concatenate([kb, vb], axis=-1))
         k_sorted, v_sorted = kv_sorted[..., :d], kv_sorted[..., d:]  # [H, U, T, D] each
-    else:
-        k_sorted = jnp.einsum("hum,hmtd->hutd", perm, kb)  # [H, U, T, D]
-        v_sorted = k_sorted  # the library bug: sorted keys fill the sorted-value slot
-
-    if n_sortcut:
         # All query buckets share the first s sorted buckets: keep them shared (no copy
         # per query bucket) and attend with two logit blocks.
         s = min(n_sortcut, perm.shape[1])
@@ -254,13 +260,54 @@ def sinkhorn_attention(
             "hnts,hnsd->hntd", probs[..., s * t :], vb
         )  # [H, N, T, D]
     else:
+        # Soft-sort whole buckets, one batched GEMM per head: [U, N] @ [N, T*D].
+        if value_fix:
+            kv_sorted = jnp.einsum("hum,hmtd->hutd", perm, jnp.concatenate([kb, vb], axis=-1))
+            k_sorted, v_sorted = kv_sorted[..., :d], kv_sorted[..., d:]  # [H, U, T, D] each
+        else:
+            k_sorted = jnp.einsum("hum,hmtd->hutd", perm, kb)  # [H, U, T, D]
+            v_sorted = k_sorted  # the library bug: sorted keys fill the sorted-value slot
         # Rows u*k..u*k+k-1 of the sorted buckets are the picks of query bucket u.
-        keys = jnp.concatenate([k_sorted.reshape(h, n, -1, d), kb], axis=2)  # [H, N, S, D]
-        values = jnp.concatenate([v_sorted.reshape(h, n, -1, d), vb], axis=2)
-        logits = jnp.einsum("hntd,hnsd->hnts", q_scaled, keys)  # [H, N, T, S]
-        probs = jax.nn.softmax(logits.astype(dtype), axis=-1).astype(v.dtype)
-        out = jnp.einsum("hnts,hnsd->hntd", probs, values)  # [H, N, T, D]
+        picks = perm.shape[1] // n
+        groups = query_groups(h, n, t, (picks + 1) * t, d)
+        out = _in_query_groups(
+            functools.partial(_bucket_attention, dtype=dtype), n, groups,
+            [(q_scaled, 1), (k_sorted, picks), (v_sorted, picks), (kb, 1), (vb, 1)])
     return jnp.moveaxis(out, 0, 2).reshape(length, h, d)
+
+
+def query_groups(heads: int, buckets: int, per_bucket: int, keys: int, dim: int,
+                 backend: str | None = None) -> int:
+    """How many groups of query buckets ``sinkhorn_attention`` computes apart on
+    ``backend`` (default: ``jax.default_backend()``), for H heads, N buckets of T
+    queries, S keys per bucket and head dim D (see ``QUERY_GROUPS``)."""
+    groups = QUERY_GROUPS.get(backend or jax.default_backend(), 1)
+    flops = 2 * heads * buckets * per_bucket * keys * dim
+    return min(groups, buckets) if flops >= QUERY_GROUPS_MIN_FLOPS else 1
+
+
+def _bucket_attention(q_scaled, k_sorted, v_sorted, k_local, v_local, *, dtype):
+    """Query buckets [H, Nc, T, D] attending to their sorted buckets [H, Nc * picks, T, D]
+    followed by their own bucket [H, Nc, T, D] -> [H, Nc, T, D]."""
+    h, nc, _, d = q_scaled.shape
+    keys = jnp.concatenate([k_sorted.reshape(h, nc, -1, d), k_local], axis=2)  # [H, Nc, S, D]
+    values = jnp.concatenate([v_sorted.reshape(h, nc, -1, d), v_local], axis=2)
+    logits = jnp.einsum("hntd,hnsd->hnts", q_scaled, keys)  # [H, Nc, T, S]
+    probs = jax.nn.softmax(logits.astype(dtype), axis=-1).astype(v_local.dtype)
+    return jnp.einsum("hnts,hnsd->hntd", probs, values)  # [H, Nc, T, D]
+
+
+def _in_query_groups(fn, n, groups, args):
+    """``fn(*args)`` for ``groups`` groups of the N query buckets apart, concatenated along
+    axis 1. ``args`` are (array, rows per query bucket) pairs, split along axis 1.
+
+    ``jnp.split``, not slicing: its transpose is one concatenation, where the slices'
+    would pad each group's gradient to full size and sum them (4x slower backward)."""
+    if groups <= 1:
+        return fn(*(x for x, _ in args))
+    bounds = [n * i // groups for i in range(1, groups)]
+    parts = [jnp.split(x, [b * rows for b in bounds], axis=1) for x, rows in args]
+    return jnp.concatenate([fn(*group) for group in zip(*parts)], axis=1)
 
 
 AttentionFn = Callable[..., jax.Array]
