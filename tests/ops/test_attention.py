@@ -96,6 +96,7 @@ def force_groups(monkeypatch):
     def force(groups):
         monkeypatch.setattr(att, "QUERY_GROUPS", {jax.default_backend(): groups})
         monkeypatch.setattr(att, "QUERY_GROUPS_MIN_FLOPS", 0)
+        monkeypatch.setattr(att.cpu_groups, "MIN_PARALLEL_GROUPS", 1)
 
     return force
 
@@ -223,6 +224,7 @@ def test_query_groups_policy():
     assert att.query_groups(2, 16, 32, 64, 16, backend="cpu") == 1
     assert att.query_groups(2, 64, 64, 128, 32, backend="gpu") == 1
     assert att.query_groups(4, 10, 1000, 2000, 64, backend="cpu") == 10  # <= buckets
+    assert att.query_groups(4, 8, 1000, 2000, 64, backend="cpu") == 1  # 8 run serially
 
 
 def test_default_groups_equal_one_group_under_jit_vmap_grad(getkey, force_groups):

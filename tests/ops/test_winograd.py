@@ -1,7 +1,7 @@
 """Winograd F(m x m x m, 3x3x3) (m = 2, 4, and mixed per axis) equals
 lax.conv_general_dilated ('SAME', 3x3x3): values and both gradients on odd and even
-volumes, whole-batch and slab by slab, under jit and vmap, and check_grads to second
-order in float64."""
+volumes, whole-batch, slab by slab and in x-groups, under jit and vmap, and check_grads to
+second order in float64."""
 
 import jax
 import jax.numpy as jnp
@@ -39,13 +39,21 @@ def test_transform_matrices_give_the_1d_correlation(tile):
 ATOL = {2: 2e-6, 4: 5e-5, (4, 2, 4): 5e-5}
 
 
+def _force_x_groups(monkeypatch):
+    """Every x-tile its own group whatever the size (the default needs 9 groups of 64)."""
+    monkeypatch.setattr(winograd, "MIN_GROUP_TILES", 1)
+    monkeypatch.setattr(winograd.cpu_groups, "MIN_PARALLEL_GROUPS", 2)
+
+
 @pytest.mark.parametrize("tiles", [2, 4, (4, 2, 4)])
-@pytest.mark.parametrize("slab_bytes", [None, 1])
+@pytest.mark.parametrize("plan", ["whole", "slabs", "x-groups"])
 @pytest.mark.parametrize("shape,c,o", [((1, 4, 4, 4), 2, 3), ((2, 5, 3, 7), 3, 2),
                                        ((1, 1, 1, 1), 2, 2), ((3, 9, 6, 5), 4, 6)])
-def test_values_and_grads_match_lax(getkey, monkeypatch, tiles, slab_bytes, shape, c, o):
-    if slab_bytes is not None:  # one batch element and one x-tile per lax.map step
-        monkeypatch.setattr(winograd, "SLAB_BYTES", slab_bytes)
+def test_values_and_grads_match_lax(getkey, monkeypatch, tiles, plan, shape, c, o):
+    if plan == "slabs":  # one batch element and one x-tile per lax.map step
+        monkeypatch.setattr(winograd, "SLAB_BYTES", 1)
+    elif plan == "x-groups":
+        _force_x_groups(monkeypatch)
     x = jax.random.normal(getkey(), shape + (c,))
     w = jax.random.normal(getkey(), (3, 3, 3, c, o))
     cot = jax.random.normal(getkey(), shape + (o,))
@@ -96,8 +104,29 @@ def test_bad_tiles_are_refused(tiles):
         winograd.conv3x3(x, w, tiles)
 
 
+def test_x_groups_where_they_can_run_concurrently():
+    def groups(shape, tiles):
+        fs = tuple(winograd.TRANSFORMS[t] for t in tiles)
+        return winograd.x_groups(winograd._plan(shape, 64, 4, fs))
+
+    # The CPN's 80x80x20: 20 x-tiles of 100 tiles in 16 groups of 1-2 x-tiles.
+    cpn = groups((1, 80, 80, 20, 32), (4, 4, 4))
+    assert len(cpn) == 16 and cpn[0] == (0, 1) and cpn[-1] == (18, 20)
+    assert all(a < e and e == a2 for (a, e), (a2, _) in zip(cpn, cpn[1:]))
+    assert len(groups((1, 40, 40, 10, 32), (4, 4, 2))) == 10
+    # 8 groups would run one after the other (the executor keeps 8 on one thread); 16^3
+    # has 4 x-tiles; 9 x-tiles of 4 tiles cannot make groups of 32.
+    assert groups((1, 30, 30, 30, 32), (4, 4, 4)) == [(0, 8)]
+    assert groups((10, 16, 16, 16, 32), (4, 4, 4)) == [(0, 4)]
+    assert groups((1, 36, 8, 8, 32), (4, 4, 4)) == [(0, 9)]
+    assert len(groups((1, 36, 28, 28, 32), (4, 4, 4))) == 9
+
+
 @pytest.mark.parametrize("tiles", [2, (4, 2, 4)])
-def test_jit_vmap_and_float64_grads(getkey, tiles):
+@pytest.mark.parametrize("plan", ["whole", "x-groups"])
+def test_jit_vmap_and_float64_grads(getkey, monkeypatch, tiles, plan):
+    if plan == "x-groups":
+        _force_x_groups(monkeypatch)
     x = jax.random.normal(getkey(), (2, 1, 4, 3, 5, 2))
     w = jax.random.normal(getkey(), (3, 3, 3, 2, 3))
     conv = lambda a, b: winograd.conv3x3(a, b, tiles)  # noqa: E731

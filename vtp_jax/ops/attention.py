@@ -16,17 +16,16 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
+from vtp_jax.ops import cpu_groups
 from vtp_jax.ops import sinkhorn as sk
 
 
 SORT_NETS = ("attention", "simple")
 
 # Query-bucket groups of the Sinkhorn bucket attention, per backend
-# (``jax.default_backend()``). XLA's CPU runtime runs one batched dot on one thread, and
-# its thunk executor hands ready work to a second worker only when more than 8 thunks
-# are ready at once (``kSplitThreshold`` in xla/backends/cpu/runtime/thunk.h). The
-# attention of different query buckets is independent, so written as 16 groups of
-# buckets it runs on two cores: cpu-small's head 7 % faster forward, 12 % per training
+# (``jax.default_backend()``). The attention of different query buckets is independent,
+# so on the CPU, written as 16 groups of buckets, it runs on two cores
+# (``vtp_jax.ops.cpu_groups``): cpu-small's head 7 % faster forward, 10 % per training
 # step (benchmarks/RESULTS.md, session 10). Groups only pay for their extra thunks
 # above ``QUERY_GROUPS_MIN_FLOPS`` of logits work per sequence (cpu-tiny's 2 MFLOP ran
 # its training step slower grouped); other backends run one group.
@@ -281,9 +280,11 @@ def query_groups(heads: int, buckets: int, per_bucket: int, keys: int, dim: int,
     """How many groups of query buckets ``sinkhorn_attention`` computes apart on
     ``backend`` (default: ``jax.default_backend()``), for H heads, N buckets of T
     queries, S keys per bucket and head dim D (see ``QUERY_GROUPS``)."""
-    groups = QUERY_GROUPS.get(backend or jax.default_backend(), 1)
+    groups = min(QUERY_GROUPS.get(backend or jax.default_backend(), 1), buckets)
     flops = 2 * heads * buckets * per_bucket * keys * dim
-    return min(groups, buckets) if flops >= QUERY_GROUPS_MIN_FLOPS else 1
+    if flops < QUERY_GROUPS_MIN_FLOPS or groups < cpu_groups.MIN_PARALLEL_GROUPS:
+        return 1  # too little work, or too few groups to run concurrently
+    return groups
 
 
 def _bucket_attention(q_scaled, k_sorted, v_sorted, k_local, v_local, *, dtype):
@@ -305,7 +306,7 @@ def _in_query_groups(fn, n, groups, args):
     would pad each group's gradient to full size and sum them (4x slower backward)."""
     if groups <= 1:
         return fn(*(x for x, _ in args))
-    bounds = [n * i // groups for i in range(1, groups)]
+    bounds = cpu_groups.group_bounds(n, groups)[1:-1]
     parts = [jnp.split(x, [b * rows for b in bounds], axis=1) for x, rows in args]
     return jnp.concatenate([fn(*group) for group in zip(*parts)], axis=1)
 

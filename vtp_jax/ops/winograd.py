@@ -22,8 +22,10 @@ Round-off (float32, random data, largest error relative to the largest output): 
 (``vtp_jax.ops.conv3d``: 4 where tiling in 4s pads little, ``WINOGRAD_TILE4_MAX_PAD``).
 
 Memory: the transformed tiles are (m+2)^3 / m^3 times the input and the output (8x for
-m = 2, 3.4x for m = 4). Up to ``SLAB_BYTES`` of them the whole batch runs at once;
-beyond, a ``lax.map`` runs one batch element (or x-slab of one) at a time.
+m = 2, 3.4x for m = 4). Up to ``SLAB_BYTES`` of them the whole batch runs at once, in
+x-slab groups computed apart where the volume has enough x-tiles (``x_groups``: XLA's
+CPU runtime runs them on two cores); beyond, a ``lax.map`` runs one batch element (or
+x-slab of one) at a time.
 
 Backward (``custom_vjp``): the input gradient is the same Winograd conv of the output
 gradient with the flipped, transposed kernel; the kernel gradient is also taken in the
@@ -40,6 +42,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+
+from vtp_jax.ops import cpu_groups
 
 
 class Transform(NamedTuple):
@@ -178,61 +182,78 @@ def _item(t, plan: _Plan, start, halo: int):
     return lax.dynamic_slice(t, (start[0], start[1], zero, zero, zero), size)
 
 
-def _setup(lhs, o: int, fs):
-    """The plan of a conv of ``lhs`` [B, X, Y, Z, C] to O channels and a function giving
-    the transformed input tiles [points, tiles, C] of an item."""
-    plan = _plan(lhs.shape, lhs.shape[-1] + o, lhs.dtype.itemsize, fs)
-    padded = _pad(lhs, plan, 1)
+# Groups of x-tiles whose transforms and products run apart (``x_groups``), at most, and
+# the fewest tiles a group may hold.
+MAX_X_GROUPS = 16
+MIN_GROUP_TILES = 32
 
-    def transformed_input(start):
-        v = _input_transform(_item(padded, plan, start, 1), fs)
-        return v.reshape(_points(fs), -1, lhs.shape[-1])
 
-    return plan, transformed_input
+def x_groups(plan: _Plan) -> list[tuple[int, int]]:
+    """[start, stop) x-tile ranges of a one-item plan, each transformed and multiplied on
+    its own so that XLA's CPU runtime runs them on two cores (``vtp_jax.ops.cpu_groups``):
+    the CPN's V2V (k3 front) at 80x80x20 424 -> 325 ms forward, 1697 -> 1552 ms for its
+    gradient (benchmarks/RESULTS.md, session 11). Only where there are enough x-tiles
+    for the groups to run concurrently; 8 groups at 30^3, which run one after the other,
+    took 1.5x the time of one."""
+    tiles_per_x = plan.per_item * plan.ty * plan.tz
+    groups = min(MAX_X_GROUPS, plan.sx, plan.sx * tiles_per_x // MIN_GROUP_TILES)
+    if len(plan.starts) != 1 or groups < cpu_groups.MIN_PARALLEL_GROUPS:
+        return [(0, plan.sx)]
+    bounds = cpu_groups.group_bounds(plan.sx, groups)
+    return list(zip(bounds[:-1], bounds[1:]))
 
 
 def _forward(lhs, rhs, fs):
     b, x, y, z, _ = lhs.shape
     o = rhs.shape[-1]
-    plan, transformed_input = _setup(lhs, o, fs)
+    plan = _plan(lhs.shape, lhs.shape[-1] + o, lhs.dtype.itemsize, fs)
+    padded = _pad(lhs, plan, 1)
     (mx, my, mz), sizes = (f.tile for f in fs), tuple(f.size for f in fs)
     u = _kernel_transform(rhs, fs)  # [points, C, O]
 
-    def one(start):
-        prod = lax.dot_general(transformed_input(start), u,
-                               (((2,), (1,)), ((0,), (0,))))  # [points, tiles, O]
-        prod = prod.reshape(*sizes, plan.per_item, plan.sx, plan.ty, plan.tz, o)
+    def one(block, n, sx):
+        v = _input_transform(block, fs).reshape(_points(fs), -1, lhs.shape[-1])
+        prod = lax.dot_general(v, u, (((2,), (1,)), ((0,), (0,))))  # [points, tiles, O]
+        prod = prod.reshape(*sizes, n, sx, plan.ty, plan.tz, o)
         out = _along_leading_axes(prod, [f.a_t for f in fs])  # [mx, my, mz, n, sx, ty, tz, O]
         out = out.transpose(3, 4, 0, 5, 1, 6, 2, 7)  # [n, sx, mx, ty, my, tz, mz, O]
-        return out.reshape(plan.per_item, mx * plan.sx, my * plan.ty, mz * plan.tz, o)
+        return out.reshape(n, mx * sx, my * plan.ty, mz * plan.tz, o)
 
     if len(plan.starts) == 1:
-        out = one(jnp.asarray(plan.starts[0]))
+        out = jnp.concatenate(
+            [one(lax.slice_in_dim(padded, mx * a, mx * e + 2, axis=1), plan.per_item, e - a)
+             for a, e in x_groups(plan)], axis=1)
     else:
-        out = lax.map(one, plan.starts)  # [items, 1, mx sx, my ty, mz tz, O]
+        out = lax.map(lambda start: one(_item(padded, plan, start, 1), plan.per_item, plan.sx),
+                      plan.starts)  # [items, 1, mx sx, my ty, mz tz, O]
     return out.reshape(b, *plan.extent, o)[:, :x, :y, :z]
 
 
 def _kernel_grad(lhs, g, rhs_shape, fs):
     """dL/dW [3, 3, 3, C, O] in the Winograd domain, item by item (see the module doc)."""
     c, o = rhs_shape[3:]
-    plan, transformed_input = _setup(lhs, o, fs)
+    plan = _plan(lhs.shape, c + o, lhs.dtype.itemsize, fs)
+    padded = _pad(lhs, plan, 1)
     (mx, my, mz), sizes = (f.tile for f in fs), tuple(f.size for f in fs)
     g_tiled = _pad(g, plan, 0)  # zero on the cropped voxels
 
-    def one(start):
-        gs = _item(g_tiled, plan, start, 0).reshape(
-            plan.per_item, plan.sx, mx, plan.ty, my, plan.tz, mz, o)
+    def one(v_block, g_block, n, sx):
+        v = _input_transform(v_block, fs).reshape(_points(fs), -1, c)
+        gs = g_block.reshape(n, sx, mx, plan.ty, my, plan.tz, mz, o)
         gs = gs.transpose(2, 4, 6, 0, 1, 3, 5, 7)  # [mx, my, mz, n, sx, ty, tz, O]
         dm = _along_leading_axes(gs, [f.a_t.T for f in fs]).reshape(_points(fs), -1, o)
-        return lax.dot_general(transformed_input(start), dm,
-                               (((1,), (1,)), ((0,), (0,))))  # [points, C, O]
+        return lax.dot_general(v, dm, (((1,), (1,)), ((0,), (0,))))  # [points, C, O]
 
     if len(plan.starts) == 1:
-        d_u = one(jnp.asarray(plan.starts[0]))
+        d_u = sum(one(lax.slice_in_dim(padded, mx * a, mx * e + 2, axis=1),
+                      lax.slice_in_dim(g_tiled, mx * a, mx * e, axis=1), plan.per_item, e - a)
+                  for a, e in x_groups(plan))
     else:
-        d_u, _ = lax.scan(lambda acc, s: (acc + one(s), None),
-                          jnp.zeros((_points(fs), c, o), lhs.dtype), plan.starts)
+        def step(acc, start):
+            return acc + one(_item(padded, plan, start, 1), _item(g_tiled, plan, start, 0),
+                             plan.per_item, plan.sx), None
+
+        d_u, _ = lax.scan(step, jnp.zeros((_points(fs), c, o), lhs.dtype), plan.starts)
     return _along_leading_axes(d_u.reshape(*sizes, c, o), [f.g.T for f in fs])  # G^T dU G
 
 
