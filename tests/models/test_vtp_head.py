@@ -135,6 +135,34 @@ def test_eval_one_at_a_time_equals_batched(tiny):
     np.testing.assert_array_equal(evaluate(cubes, valid), batched)
 
 
+@pytest.mark.parametrize("eval_chunk", [1, 3, 4, None])
+def test_eval_chunks_equal_the_whole_batch_under_jit_and_vmap(tiny, eval_chunk):
+    """``eval_chunk`` scans the eval forward over chunks of proposals (3 pads 4 to 6):
+    same variables, same volumes as all at once, also vmapped over frames."""
+    _, cubes, valid, variables, train_fn, _ = tiny
+    _, state = train_fn(variables, cubes, jax.random.key(7))
+    variables = {**variables, **state}
+    whole = vtp_head_preset("cpu-tiny", J, eval_chunk=None)
+    head = vtp_head_preset("cpu-tiny", J, eval_chunk=eval_chunk)
+    assert (jax.tree.structure(head.init(jax.random.key(0), cubes, valid, train=False))
+            == jax.tree.structure(variables))
+    expected = whole.apply(variables, cubes, valid, train=False)
+    chunked = jax.jit(lambda c, m: head.apply(variables, c, m, train=False))
+    np.testing.assert_allclose(chunked(cubes, valid), expected, atol=1e-6)
+    frames = jnp.stack([cubes, cubes[::-1]]), jnp.stack([valid, valid[::-1]])
+    np.testing.assert_allclose(jax.vmap(chunked)(*frames)[1], expected[::-1], atol=1e-6)
+    # Gradients through the scan (e.g. saliency at eval) match the batch at once.
+    grad = jax.grad(lambda c, h: jnp.sum(h.apply(variables, c, valid, train=False) ** 2))
+    np.testing.assert_allclose(grad(cubes, head), grad(cubes, whole), rtol=1e-4, atol=1e-7)
+
+
+def test_eval_chunk_must_be_positive(tiny):
+    _, cubes, valid, variables, _, _ = tiny
+    with pytest.raises(ValueError, match="eval_chunk must be None or >= 1, got 0"):
+        vtp_head_preset("cpu-tiny", J, eval_chunk=0).apply(variables, cubes, valid,
+                                                           train=False)
+
+
 def test_stochastic_eval_uses_gumbel_rng(tiny):
     _, cubes, valid, variables, _, _ = tiny
     head = vtp_head_preset("cpu-tiny", J, stochastic_eval=True)
@@ -143,6 +171,13 @@ def test_stochastic_eval_uses_gumbel_rng(tiny):
     a, b = evaluate(jax.random.key(0)), evaluate(jax.random.key(1))
     np.testing.assert_array_equal(evaluate(jax.random.key(0)), a)
     assert not np.allclose(a, b)
+    # Scanned one at a time (the default eval_chunk) or all at once, each proposal
+    # draws its own noise: the same cube twice gives two different volumes.
+    twice, both = jnp.stack([cubes[0], cubes[0]]), jnp.ones(2, bool)
+    for chunk in (1, None):
+        out = vtp_head_preset("cpu-tiny", J, stochastic_eval=True, eval_chunk=chunk).apply(
+            variables, twice, both, train=False, rngs={"gumbel": jax.random.key(0)})
+        assert not np.allclose(out[0], out[1])
     with pytest.raises(Exception, match="gumbel"):
         head.apply(variables, cubes, valid, train=False)
 

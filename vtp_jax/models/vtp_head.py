@@ -92,6 +92,12 @@ class VTPHead(nn.Module):
         128 -> 256 conv of the released branch). The other convolutions, the attention
         op, BatchNorm and the soft-argmax stay float32; parameters are float32 either way.
       bn_axis_name: forwarded to the masked BatchNorms.
+      eval_chunk: proposals per step of the eval forward (``train=False``; None: all at
+        once). There BatchNorm uses its running statistics, so proposals are independent
+        and a ``scan`` over chunks of them gives the same volumes; one at a time ran
+        faster on the 2-core CPU than all ten at once (released 7.9 -> 5.6 s, cpu-small
+        256 -> 210 ms: a tenth of the activations stays in cache, benchmarks/RESULTS.md,
+        session 11). Training always runs the batch at once (BN statistics over it).
     """
 
     num_joints: int
@@ -112,6 +118,7 @@ class VTPHead(nn.Module):
     output_scale_init: float = 1.0
     matmul_dtype: str = "float32"
     bn_axis_name: str | None = None
+    eval_chunk: int | None = 1
 
     def _attention_options(self) -> dict[str, Any]:
         options = dict(self.attention_options or {})
@@ -146,7 +153,6 @@ class VTPHead(nn.Module):
             matmul_dtype=self.matmul_dtype, name="transformer")(tokens, deterministic=not (train or self.stochastic_eval))
         return tokens.reshape(p, *self.cube_shape, self.embed_dim)  # [P, X, Y, Z, E]
 
-    @nn.compact
     def __call__(self, cubes: jax.Array, valid: jax.Array, *, train: bool) -> jax.Array:
         """Joint volumes for each proposal.
 
@@ -174,6 +180,28 @@ class VTPHead(nn.Module):
         if self.matmul_dtype not in MATMUL_DTYPES:
             raise ValueError(f"VTPHead (vtp_jax/models/vtp_head.py): matmul_dtype must be one "
                              f"of {MATMUL_DTYPES}, got {self.matmul_dtype!r}")
+        if self.eval_chunk is not None and self.eval_chunk < 1:
+            raise ValueError(f"VTPHead (vtp_jax/models/vtp_head.py): eval_chunk must be None "
+                             f"or >= 1, got {self.eval_chunk!r}")
+        p, chunk = cubes.shape[0], self.eval_chunk
+        if train or chunk is None or p <= chunk or self.is_initializing():
+            return self._volumes(cubes, valid, train)
+        steps = -(-p // chunk)
+        pad = steps * chunk - p  # padded proposals are invalid: zero cubes, zero volumes
+        cubes = jnp.pad(cubes, ((0, pad),) + ((0, 0),) * 4)
+        valid = jnp.pad(valid, (0, pad))
+        scan = nn.scan(VTPHead._eval_step, variable_broadcast=True,
+                       split_rngs={"gumbel": True}, length=steps)
+        _, out = scan(self, None, (cubes.reshape(steps, chunk, *cubes.shape[1:]),
+                                   valid.reshape(steps, chunk)))
+        return out.reshape(steps * chunk, *out.shape[2:])[:p]
+
+    def _eval_step(self, carry, chunk):
+        return carry, self._volumes(*chunk, train=False)
+
+    @nn.compact
+    def _volumes(self, cubes: jax.Array, valid: jax.Array, train: bool) -> jax.Array:
+        """The head on [P, X, Y, Z, J] cubes at once (see ``__call__``)."""
         features = []
         if self.branches != "transformer" or self.convs_before_embedding:
             conv = self._conv_branch(cubes, valid, train)  # [P, X, Y, Z, C2]
