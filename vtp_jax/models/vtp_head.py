@@ -150,7 +150,8 @@ class VTPHead(nn.Module):
         tokens = SinkhornTransformer(
             depth=self.depth, dim=self.embed_dim, heads=self.heads, attention=self.attention,
             attention_options=self._attention_options(), remat=self.remat,
-            matmul_dtype=self.matmul_dtype, name="transformer")(tokens, deterministic=not (train or self.stochastic_eval))
+            matmul_dtype=self.matmul_dtype, name="transformer")(
+                tokens, deterministic=not (train or self.stochastic_eval))
         return tokens.reshape(p, *self.cube_shape, self.embed_dim)  # [P, X, Y, Z, E]
 
     def __call__(self, cubes: jax.Array, valid: jax.Array, *, train: bool) -> jax.Array:
