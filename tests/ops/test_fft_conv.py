@@ -23,12 +23,23 @@ def _reference(x, w, pads):
                                     precision=lax.Precision.HIGHEST)
 
 
+def _prime_factors(n):
+    factors, p = set(), 2
+    while n > 1:
+        while n % p == 0:
+            factors.add(p)
+            n //= p
+        p += 1
+    return factors
+
+
 def test_fft_length_has_only_small_prime_factors():
     got = [fft_conv.fft_length(n) for n in (1, 7, 11, 13, 23, 83, 97)]
-    assert got == [1, 8, 12, 15, 24, 90, 100]
+    assert got == [1, 7, 12, 14, 24, 84, 98]
     for n in range(1, 200):
         m = fft_conv.fft_length(n)
-        assert m >= n and all(fft_conv.fft_length(k) != k for k in range(n, m))
+        assert m >= n and _prime_factors(m) <= {2, 3, 5, 7}
+        assert all(not _prime_factors(k) <= {2, 3, 5, 7} for k in range(n, m))
 
 
 @pytest.mark.parametrize("kernel,pads", [

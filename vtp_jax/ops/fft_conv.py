@@ -25,12 +25,20 @@ import numpy as np
 from jax import lax
 
 
+# Prime factors an FFT length may have. 7 too: its radix is fast, and the CPN grid's 83
+# (80 + 3) then rounds to 84 instead of 90, 13 % fewer frequencies per 2D slice: the k7
+# 17 -> 16 conv at 80x80x20 173 -> 153 ms forward, 403 -> 328 ms gradient; 15 -> 16 at
+# 64^3 (67 -> 70, not 72) 353 -> 331 / 865 -> 801 ms (2-core Intel Xeon, one process,
+# alternating; benchmarks/RESULTS.md, session 11).
+FFT_PRIMES = (2, 3, 5, 7)
+
+
 def fft_length(n: int) -> int:
-    """The smallest length >= n with no prime factor above 5 (fast for the FFT)."""
+    """The smallest length >= n with no prime factor outside ``FFT_PRIMES``."""
     m = n
     while True:
         r = m
-        for p in (2, 3, 5):
+        for p in FFT_PRIMES:
             while r % p == 0:
                 r //= p
         if r == 1:
