@@ -289,13 +289,26 @@ def query_groups(heads: int, buckets: int, per_bucket: int, keys: int, dim: int,
 
 def _bucket_attention(q_scaled, k_sorted, v_sorted, k_local, v_local, *, dtype):
     """Query buckets [H, Nc, T, D] attending to their sorted buckets [H, Nc * picks, T, D]
-    followed by their own bucket [H, Nc, T, D] -> [H, Nc, T, D]."""
+    followed by their own bucket [H, Nc, T, D] -> [H, Nc, T, D].
+
+    One softmax over both key sets, computed without concatenating them: two products,
+    a joint max and sum, and the normalisation applied to the [T, D] output rather than
+    to the [T, S] probabilities. The same function as a softmax over the concatenated
+    keys; the concatenated K and V ([H, Nc, S, D], 110 MB each at released) and their
+    split in the backward cost released's train step 9 % (2426 -> 2217 ms), paper's 9 %
+    (3183 -> 2911 ms) on the 2-core Intel Xeon (benchmarks/RESULTS.md, session 11)."""
     h, nc, _, d = q_scaled.shape
-    keys = jnp.concatenate([k_sorted.reshape(h, nc, -1, d), k_local], axis=2)  # [H, Nc, S, D]
-    values = jnp.concatenate([v_sorted.reshape(h, nc, -1, d), v_local], axis=2)
-    logits = jnp.einsum("hntd,hnsd->hnts", q_scaled, keys)  # [H, Nc, T, S]
-    probs = jax.nn.softmax(logits.astype(dtype), axis=-1).astype(v_local.dtype)
-    return jnp.einsum("hnts,hnsd->hntd", probs, values)  # [H, Nc, T, D]
+    k_sorted, v_sorted = k_sorted.reshape(h, nc, -1, d), v_sorted.reshape(h, nc, -1, d)
+    logits_sorted = jnp.einsum("hntd,hnsd->hnts", q_scaled, k_sorted).astype(dtype)
+    logits_local = jnp.einsum("hntd,hnsd->hnts", q_scaled, k_local).astype(dtype)
+    # Any shift gives the same softmax; the max keeps exp() in range.
+    shift = jax.lax.stop_gradient(jnp.maximum(logits_sorted.max(-1, keepdims=True),
+                                              logits_local.max(-1, keepdims=True)))
+    exp_sorted, exp_local = jnp.exp(logits_sorted - shift), jnp.exp(logits_local - shift)
+    total = exp_sorted.sum(-1, keepdims=True) + exp_local.sum(-1, keepdims=True)  # [H, Nc, T, 1]
+    out = (jnp.einsum("hnts,hnsd->hntd", exp_sorted.astype(v_local.dtype), v_sorted)
+           + jnp.einsum("hnts,hnsd->hntd", exp_local.astype(v_local.dtype), v_local))
+    return out / total.astype(out.dtype)  # [H, Nc, T, D]
 
 
 def _in_query_groups(fn, n, groups, args):
