@@ -185,6 +185,7 @@ class VTPHead(nn.Module):
             raise ValueError(f"VTPHead (vtp_jax/models/vtp_head.py): eval_chunk must be None "
                              f"or >= 1, got {self.eval_chunk!r}")
         p, chunk = cubes.shape[0], self.eval_chunk
+        # init creates the variables the scan broadcasts, so it runs the batch at once.
         if train or chunk is None or p <= chunk or self.is_initializing():
             return self._volumes(cubes, valid, train)
         steps = -(-p // chunk)
