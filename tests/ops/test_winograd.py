@@ -40,7 +40,8 @@ ATOL = {2: 2e-6, 4: 5e-5, (4, 2, 4): 5e-5}
 
 
 def _force_x_groups(monkeypatch):
-    """Every x-tile its own group whatever the size (the default needs 9 groups of 64)."""
+    """Every x-tile its own group whatever the size (the default needs 9 groups of at
+    least 32 tiles)."""
     monkeypatch.setattr(winograd, "MIN_GROUP_TILES", 1)
     monkeypatch.setattr(winograd.cpu_groups, "MIN_PARALLEL_GROUPS", 2)
 

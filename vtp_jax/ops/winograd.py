@@ -174,12 +174,18 @@ def _pad(t, plan: _Plan, lo: int):
 
 
 def _item(t, plan: _Plan, start, halo: int):
-    """The [per_item, mx sx + 2 halo, Y_t, Z_t, .] block of a padded volume at ``start``."""
+    """The [per_item, mx sx + 2 halo, Y_t, Z_t, .] block of a padded volume at ``start``
+    (an item of a multi-item plan, inside its ``lax.map``)."""
     size = (plan.per_item, plan.fs[0].tile * plan.sx + 2 * halo) + t.shape[2:]
-    if size == t.shape:  # the one item of a whole-batch plan
-        return t
     zero = jnp.zeros((), start.dtype)  # index dtypes must agree (int64 under x64)
     return lax.dynamic_slice(t, (start[0], start[1], zero, zero, zero), size)
+
+
+def _x_tiles(t, plan: _Plan, start: int, stop: int, halo: int):
+    """x-tiles [start, stop) of a one-item plan's padded volume, with ``halo`` voxels of
+    context each side (the static counterpart of ``_item``, for ``x_groups``)."""
+    mx = plan.fs[0].tile
+    return lax.slice_in_dim(t, mx * start, mx * stop + 2 * halo, axis=1)
 
 
 # Groups of x-tiles whose transforms and products run apart (``x_groups``), at most, and
@@ -221,7 +227,7 @@ def _forward(lhs, rhs, fs):
 
     if len(plan.starts) == 1:
         out = jnp.concatenate(
-            [one(lax.slice_in_dim(padded, mx * a, mx * e + 2, axis=1), plan.per_item, e - a)
+            [one(_x_tiles(padded, plan, a, e, 1), plan.per_item, e - a)
              for a, e in x_groups(plan)], axis=1)
     else:
         out = lax.map(lambda start: one(_item(padded, plan, start, 1), plan.per_item, plan.sx),
@@ -245,8 +251,8 @@ def _kernel_grad(lhs, g, rhs_shape, fs):
         return lax.dot_general(v, dm, (((1,), (1,)), ((0,), (0,))))  # [points, C, O]
 
     if len(plan.starts) == 1:
-        d_u = sum(one(lax.slice_in_dim(padded, mx * a, mx * e + 2, axis=1),
-                      lax.slice_in_dim(g_tiled, mx * a, mx * e, axis=1), plan.per_item, e - a)
+        d_u = sum(one(_x_tiles(padded, plan, a, e, 1), _x_tiles(g_tiled, plan, a, e, 0),
+                      plan.per_item, e - a)
                   for a, e in x_groups(plan))
     else:
         def step(acc, start):
