@@ -341,3 +341,43 @@ def test_predict_fn_reuses_its_program_for_another_calibration(checkpoint):
     # The barely trained CPN scores almost flat, but a camera 300 mm away sees other voxels:
     # had the program kept the first rig, the two would be bitwise equal.
     assert not np.array_equal(first["root_volume"], second["root_volume"])
+
+
+def test_predict_fn_computes_the_fft_spectra_once_per_set_of_weights(checkpoint):
+    """make_predict_fn caches the CPN front conv's kernel spectrum (models.fft_spectra)
+    while it is handed the same weights, recomputes it for new ones (a stale spectrum
+    would give the old CPN's volume), and predicts what the model does without it."""
+    import jax
+    from unittest import mock
+
+    from vtp_jax.models import fft_spectra
+
+    config = predict.load_run_config(checkpoint)
+    config.model.cpn_front_kernel = 7  # the reference's k7, which runs through the FFT
+    cameras, _ = experiment.build_cameras(config)
+    example = experiment.example_batch(config, int(cameras.R.shape[0]))
+    model = experiment.build_model(config)
+    variables = jax.jit(experiment.make_init_fn(model, cameras, example))(jax.random.key(3))
+    heatmaps = np.random.default_rng(1).uniform(
+        size=(2, *example["heatmaps"].shape[1:])).astype(np.float32)
+    real, calls = fft_spectra.with_fft_spectra, []
+
+    def counted(*args, **kwargs):
+        out = real(*args, **kwargs)
+        calls.append(fft_spectra.FFT_SPECTRA in out)
+        return out
+
+    fn = experiment.make_predict_fn(model, cameras)
+    with mock.patch.object(fft_spectra, "with_fft_spectra", counted):
+        first, again = fn(variables, heatmaps), fn(variables, heatmaps)
+        assert calls == [True]  # one FFT conv in the CPN, computed once
+        scaled = jax.tree.map(lambda a: a * np.float32(1.5), variables)
+        moved = fn(scaled, heatmaps)
+        assert calls == [True, True]
+    np.testing.assert_array_equal(first["root_volume"], again["root_volume"])
+    plain = experiment._predict(model, scaled, cameras, heatmaps, None, None)
+    assert not np.allclose(moved["root_volume"], first["root_volume"])
+    scale = float(np.max(np.abs(plain["root_volume"])))
+    np.testing.assert_allclose(moved["root_volume"], plain["root_volume"], rtol=1e-4,
+                               atol=1e-5 * scale)
+    np.testing.assert_allclose(moved["joints_mm"], plain["joints_mm"], rtol=1e-3, atol=0.05)

@@ -115,3 +115,52 @@ def test_dispatch_sends_large_kernels_while_the_spectrum_is_small(getkey):
         off = conv3d.conv_general_dilated(x, w, (1, 1, 1), "SAME", dimension_numbers=DN)
     np.testing.assert_allclose(np.asarray(on), np.asarray(off), rtol=1e-4,
                                atol=5e-6 * float(jnp.max(jnp.abs(off))))
+
+
+def test_cached_spectrum_gives_the_same_values_and_exact_grads(getkey):
+    """A spectrum computed beforehand (``kernel_spectrum``) replaces the kernel's in the
+    forward pass; both gradients stay those of the convolution (its custom JVP), under
+    jit and vmap, and check_grads passes in float64 with the spectrum taken from the
+    perturbed kernel (as a caller computing it from the weights would)."""
+    pads = ((3, 3), (2, 3), (3, 2))
+    x = jax.random.normal(getkey(), (2, 9, 8, 7, 3))
+    w = jax.random.normal(getkey(), (7, 6, 6, 3, 4))
+    spectrum = fft_conv.kernel_spectrum(x.shape, w, pads)
+    assert spectrum.shape == fft_conv.spectrum_shape(x.shape, w.shape, pads)
+    assert spectrum.shape == (3, 4, *fft_conv.fft_lengths((9, 8, 7), pads)[:2], 6)
+    cot = jax.random.normal(getkey(), _reference(x, w, pads).shape)
+
+    def vjp(conv):
+        out, pullback = jax.vjp(conv, x, w)
+        return (out, *pullback(cot))
+
+    got = jax.jit(lambda s: vjp(lambda a, b: fft_conv.conv3d_fft(a, b, pads, spectrum=s)))(
+        spectrum)
+    want = vjp(lambda a, b: _reference(a, b, pads))
+    for a, b, name in zip(got, want, ("output", "d_lhs", "d_rhs")):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4,
+                                   atol=5e-6 * float(jnp.max(jnp.abs(b))), err_msg=name)
+    # vmap over inputs sharing one kernel and its spectrum.
+    batched = jax.jit(jax.vmap(lambda a: fft_conv.conv3d_fft(a, w, pads, spectrum=spectrum)))(
+        x[:, None])
+    np.testing.assert_allclose(np.asarray(batched[:, 0]), np.asarray(want[0]), rtol=1e-4,
+                               atol=5e-6 * float(jnp.max(jnp.abs(want[0]))))
+    with jax.enable_x64(True):
+        args = (x[:1].astype(jnp.float64), w.astype(jnp.float64))
+
+        def cached(a, b):
+            return fft_conv.conv3d_fft(a, b, pads,
+                                       spectrum=fft_conv.kernel_spectrum(a.shape, b, pads))
+
+        np.testing.assert_allclose(np.asarray(cached(*args)),
+                                   np.asarray(_reference(*args, pads)), rtol=1e-10, atol=1e-10)
+        check_grads(jax.jit(cached), args, order=2, modes=("fwd", "rev"))
+
+
+def test_a_spectrum_of_other_shapes_is_refused(getkey):
+    pads = ((3, 3),) * 3
+    x = jax.random.normal(getkey(), (1, 9, 8, 7, 3))
+    w = jax.random.normal(getkey(), (7, 7, 7, 3, 4))
+    stale = fft_conv.kernel_spectrum((1, 16, 8, 7, 3), w, pads)  # another grid
+    with pytest.raises(ValueError, match=r"spectrum must be \(3, 4, 12, 12, 6\).*other shapes"):
+        fft_conv.conv3d_fft(x, w, pads, spectrum=stale)

@@ -352,6 +352,10 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
       [B, X', Y', Z', O], identical in layout and (up to summation order) in value to
       ``lax.conv_general_dilated``.
     """
+    if fft_pads(lhs, rhs, window_strides, padding, lhs_dilation, rhs_dilation,
+                dimension_numbers, feature_group_count, batch_group_count,
+                preferred_element_type) is not None:
+        return fft_conv.conv3d_fft(lhs, rhs, _pads(lhs, rhs, padding))
     if not (rewrites_apply() and _fast_case(lhs, rhs, window_strides, lhs_dilation,
                                             rhs_dilation, dimension_numbers,
                                             feature_group_count, batch_group_count)):
@@ -361,8 +365,6 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
             feature_group_count=feature_group_count, batch_group_count=batch_group_count,
             precision=precision, preferred_element_type=preferred_element_type)
     pads = _pads(lhs, rhs, padding)
-    if _use_fft(lhs, rhs, pads, preferred_element_type):
-        return fft_conv.conv3d_fft(lhs, rhs, pads)
     if custom_backward and _use_winograd(lhs, rhs, pads, preferred_element_type):
         return winograd.conv3x3(lhs, rhs, winograd.tiles_for(lhs.shape, WINOGRAD_TILE4_MAX_PAD))
     products = _use_output_products(rhs.shape)
@@ -371,6 +373,19 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
     else:
         fn = _output_products_conv if products else _unfold_conv
     return fn(lhs, rhs, pads, precision, preferred_element_type)
+
+
+def fft_pads(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
+             dimension_numbers=None, feature_group_count=1, batch_group_count=1,
+             preferred_element_type=None):
+    """The explicit pads if ``conv_general_dilated`` runs this convolution through the FFT
+    (``vtp_jax.ops.fft_conv``), else None: where a kernel spectrum can be cached."""
+    if not (rewrites_apply() and _fast_case(lhs, rhs, window_strides, lhs_dilation,
+                                            rhs_dilation, dimension_numbers,
+                                            feature_group_count, batch_group_count)):
+        return None
+    pads = _pads(lhs, rhs, padding)
+    return pads if _use_fft(lhs, rhs, pads, preferred_element_type) else None
 
 
 conv_general_dilated_autodiff = functools.partial(conv_general_dilated,

@@ -17,9 +17,14 @@ FFT of the zero-padded kernel, C * O of them), written as real products. The
 channel sum is an elementwise multiply and reduce over C (a batched complex matmul of
 [1, C] x [C, O] per frequency ran 7x slower). Gradients are autodiff's (FFTs and
 products transpose to FFTs and products). Round-off: ~5e-7 of the largest output in
-float32.
+float32. The kernel spectrum depends on the weights and the input's extent only, so
+inference may compute it once (``kernel_spectrum``) and pass it in: ~100 ms of the CPN's
+~650 ms forward (2-core AMD EPYC, session 12; ``vtp_jax.models.fft_spectra``).
 """
 
+import functools
+
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
@@ -92,7 +97,23 @@ def _kernel_spectrum(rhs, pads, lengths):
     return lax.complex(re, im)
 
 
-def conv3d_fft(lhs, rhs, pads):
+def spectrum_shape(lhs_shape, rhs_shape, pads) -> tuple[int, ...]:
+    """Shape [C, O, Nx, Ny, Nz // 2 + 1] of ``kernel_spectrum`` for these shapes."""
+    nx, ny, nz = fft_lengths(lhs_shape[1:4], pads)
+    return (rhs_shape[3], rhs_shape[4], nx, ny, nz // 2 + 1)
+
+
+def kernel_spectrum(lhs_shape, rhs, pads):
+    """The kernel spectrum K [C, O, Nx, Ny, Nz // 2 + 1] (complex) that ``conv3d_fft``
+    multiplies with the input's, for an input of shape ``lhs_shape`` [B, X, Y, Z, C].
+
+    It depends on the kernel and the input's extent only, so inference over many inputs
+    can compute it once and pass it to ``conv3d_fft`` (``vtp_jax.models.layers``,
+    "fft_spectra")."""
+    return _kernel_spectrum(rhs, pads, fft_lengths(lhs_shape[1:4], pads))
+
+
+def conv3d_fft(lhs, rhs, pads, spectrum=None):
     """The stride-1 3D correlation of ``lhs`` with ``rhs`` under explicit ``pads``, by FFT.
 
     Note: B batch, X Y Z spatial, C input and O output channels.
@@ -101,11 +122,41 @@ def conv3d_fft(lhs, rhs, pads):
       lhs: [B, X, Y, Z, C] float32 (or float64).
       rhs: [kx, ky, kz, C, O] (DHWIO, as ``flax.linen.Conv``).
       pads: ((lo, hi),) per spatial axis, each >= 0.
+      spectrum: None, or ``kernel_spectrum(lhs.shape, rhs, pads)`` computed earlier. It
+        is used in place of ``rhs``'s in the forward pass; derivatives are those of the
+        convolution with ``rhs`` (bilinear: the kernel's tangent is transformed on the
+        fly), so gradients stay exact as long as the spectrum is that of ``rhs``.
 
     Returns:
       [B, X', Y', Z', O], X' = X + lo + hi - kx + 1 (and so on): ``lax.conv_general_dilated``
       with those pads, NDHWC / DHWIO, up to round-off.
     """
+    if spectrum is None:
+        return _conv3d_fft(lhs, rhs, pads, None)
+    expected = spectrum_shape(lhs.shape, rhs.shape, pads)
+    if tuple(spectrum.shape) != expected:
+        raise ValueError(f"conv3d_fft (vtp_jax/ops/fft_conv.py): spectrum must be {expected} "
+                         f"for lhs {lhs.shape} and rhs {rhs.shape} under pads {pads}, got "
+                         f"{tuple(spectrum.shape)}: it was computed for other shapes")
+    return _cached_fft(lhs, rhs, spectrum, tuple(map(tuple, pads)))
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
+def _cached_fft(lhs, rhs, spectrum, pads):
+    return _conv3d_fft(lhs, rhs, pads, spectrum)
+
+
+@_cached_fft.defjvp
+def _cached_fft_jvp(pads, primals, tangents):
+    lhs, rhs, spectrum = primals
+    d_lhs, d_rhs, _ = tangents  # the spectrum is derived data: no derivative of its own
+    out = _cached_fft(lhs, rhs, spectrum, pads)
+    # Bilinear in (lhs, rhs): d(lhs * rhs) = d_lhs * rhs + lhs * d_rhs.
+    d_out = (_conv3d_fft(d_lhs, rhs, pads, spectrum) + _conv3d_fft(lhs, d_rhs, pads, None))
+    return out, d_out
+
+
+def _conv3d_fft(lhs, rhs, pads, spectrum):
     b, *spatial, c = lhs.shape
     ks = rhs.shape[:3]
     lengths = fft_lengths(spatial, pads)
@@ -114,7 +165,9 @@ def conv3d_fft(lhs, rhs, pads):
     padded = jnp.pad(lhs.transpose(0, 4, 1, 2, 3),
                      ((0, 0), (0, 0), *((0, m - n) for m, n in zip(lengths, spatial))))
     x_hat = jnp.fft.rfftn(padded, axes=(2, 3, 4))  # [B, C, Nx, Ny, Fz]
-    kernel = _kernel_spectrum(rhs, pads, lengths).astype(x_hat.dtype)  # [C, O, Nx, Ny, Fz]
+    if spectrum is None:
+        spectrum = _kernel_spectrum(rhs, pads, lengths)
+    kernel = spectrum.astype(x_hat.dtype)  # [C, O, Nx, Ny, Fz]
     # The channel sum as C multiply-adds of whole spectra (one fused pass; a batched
     # [1, C] x [C, O] matmul per frequency ran several times slower).
     y_hat = jnp.sum(x_hat[:, :, None] * kernel[None], axis=1)  # [B, O, Nx, Ny, Fz]
