@@ -108,8 +108,7 @@ def kernel_spectrum(lhs_shape, rhs, pads):
     multiplies with the input's, for an input of shape ``lhs_shape`` [B, X, Y, Z, C].
 
     It depends on the kernel and the input's extent only, so inference over many inputs
-    can compute it once and pass it to ``conv3d_fft`` (``vtp_jax.models.layers``,
-    "fft_spectra")."""
+    can compute it once and pass it to ``conv3d_fft`` (``vtp_jax.models.fft_spectra``)."""
     return _kernel_spectrum(rhs, pads, fft_lengths(lhs_shape[1:4], pads))
 
 

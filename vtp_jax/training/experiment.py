@@ -365,6 +365,10 @@ def make_predict_fn(model, cameras: Camera):
     heatmap size, batch) reuses one trace and one compiled program, whatever the
     calibration. Settings read while tracing (``vtp_jax.ops.conv3d``'s dispatch
     constants) therefore take effect for a model's first evaluation in a process.
+
+    The FFT convolutions' kernel spectra (the CPN's k7 front conv, ``models.fft_spectra``)
+    are computed once per set of weights and reused batch after batch; new weight arrays
+    get new spectra.
     """
 
     cache = {}  # the last parameters seen and their FFT conv spectra
