@@ -13,7 +13,9 @@ import os
 import shutil
 import subprocess
 import sys
+from unittest import mock
 
+import jax
 import numpy as np
 import pytest
 
@@ -25,6 +27,7 @@ from vtp_jax.data.shelf_campus import read_detections
 from vtp_jax.geometry.space import estimate_capture_space
 from vtp_jax.geometry.voxels import VoxelGrid
 from vtp_jax.metrics.joints14 import coco17_to_joints14
+from vtp_jax.models import fft_spectra
 from vtp_jax.training import experiment
 
 from conftest import REPO_ROOT
@@ -347,11 +350,6 @@ def test_predict_fn_computes_the_fft_spectra_once_per_set_of_weights(checkpoint)
     """make_predict_fn caches the CPN front conv's kernel spectrum (models.fft_spectra)
     while it is handed the same weights, recomputes it for new ones (a stale spectrum
     would give the old CPN's volume), and predicts what the model does without it."""
-    import jax
-    from unittest import mock
-
-    from vtp_jax.models import fft_spectra
-
     config = predict.load_run_config(checkpoint)
     config.model.cpn_front_kernel = 7  # the reference's k7, which runs through the FFT
     cameras, _ = experiment.build_cameras(config)
