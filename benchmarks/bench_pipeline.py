@@ -38,7 +38,7 @@ from vtp_jax.geometry.cameras import stack_cameras  # noqa: E402
 from vtp_jax.geometry.projection import aggregate_views  # noqa: E402
 from vtp_jax.geometry.voxels import VoxelGrid  # noqa: E402
 from vtp_jax.models.detector import VTPNet  # noqa: E402
-from vtp_jax.models.fft_spectra import with_fft_spectra  # noqa: E402
+from vtp_jax.models.fft_spectra import FFT_SPECTRA, with_fft_spectra  # noqa: E402
 from vtp_jax.models.v2v import V2VNet  # noqa: E402
 from vtp_jax.models.vtp_head import VTP_HEAD_PRESETS, vtp_head_preset  # noqa: E402
 from vtp_jax.ops.nms3d import nms_topk  # noqa: E402
@@ -74,6 +74,7 @@ def _jax_frame(preset, heatmaps_np, cameras, runs, warmup):
     # As a frame loop with fixed weights would: the CPN's k7 kernel spectrum is computed
     # once, not per frame (vtp_jax.models.fft_spectra).
     variables = with_fft_spectra(net, variables, heatmaps, cameras, train=False)
+    info["fft_spectra_cached"] = FFT_SPECTRA in variables
 
     start = time.perf_counter()
     frame = jax.jit(lambda v, hm, cams: net.apply(v, hm, cams, train=False)).lower(
