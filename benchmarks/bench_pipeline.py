@@ -85,10 +85,9 @@ def _jax_frame(preset, heatmaps_np, cameras, runs, warmup):
 
     # Stages, each jitted on its own, fed with the previous stage's real outputs.
     v2v = V2VNet(1)
-    v2v_vars = jax.jit(lambda k: v2v.init(k, jnp.zeros((1, *capture.shape, NUM_JOINTS)),
-                                          train=False))(jax.random.key(1))
-    v2v_vars = with_fft_spectra(v2v, v2v_vars, jnp.zeros((1, *capture.shape, NUM_JOINTS)),
-                                train=False)
+    volume_like = jnp.zeros((1, *capture.shape, NUM_JOINTS))
+    v2v_vars = jax.jit(lambda k: v2v.init(k, volume_like, train=False))(jax.random.key(1))
+    v2v_vars = with_fft_spectra(v2v, v2v_vars, volume_like, train=False)
     head_vars = jax.jit(lambda k: head.init(
         k, jnp.zeros((MAX_PROPOSALS, *cube.shape, NUM_JOINTS)),
         jnp.ones(MAX_PROPOSALS, bool), train=False))(jax.random.key(2))

@@ -106,3 +106,16 @@ def test_stale_spectra_of_another_grid_are_refused(getkey):
     stale = fft_spectra.with_fft_spectra(net, variables, bigger, train=False)
     with pytest.raises(ValueError, match="spectrum must be .* other shapes"):
         net.apply(stale, x, train=False)
+
+
+def test_no_spectrum_where_the_bfloat16_products_take_the_conv(getkey):
+    """With matmul_dtype="bfloat16", wide convs run as conv3d_matmuls, not by FFT: no
+    spectrum is cached for them, so the cached and the uncached model run the same path."""
+    x = jax.random.normal(getkey(), (1, 4, 4, 4, conv3d_ops.MATMUL_MIN_CHANNELS))
+    for dtype, cached in (("float32", True), ("bfloat16", False)):
+        conv = conv3d(conv3d_ops.MATMUL_MIN_CHANNELS, 5, x.shape[-1], init="torch",
+                      matmul_dtype=dtype)
+        variables = conv.init(getkey(), x)
+        with_spectra = fft_spectra.with_fft_spectra(conv, variables, x)
+        assert (fft_spectra.FFT_SPECTRA in with_spectra) == cached, dtype
+        _close(jax.jit(conv.apply)(with_spectra, x), jax.jit(conv.apply)(variables, x))

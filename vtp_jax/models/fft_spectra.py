@@ -46,17 +46,19 @@ class SpectrumCachingConv(nn.Module):
                  batch_group_count=1, precision=None, preferred_element_type=None):
         args = (lhs, rhs, window_strides, padding, lhs_dilation, rhs_dilation,
                 dimension_numbers, feature_group_count, batch_group_count)
-        pads = conv3d_ops.fft_pads(*args, preferred_element_type=preferred_element_type)
-        if pads is not None:
-            if self.has_variable(FFT_SPECTRA, "spectrum"):
-                spectrum = self.get_variable(FFT_SPECTRA, "spectrum")
-                return fft_conv.conv3d_fft(lhs, rhs, pads, spectrum=spectrum)
-            if self.is_mutable_collection(FFT_SPECTRA) and not self.is_initializing():
-                spectrum = fft_conv.kernel_spectrum(lhs.shape, rhs, pads)
-                self.put_variable(FFT_SPECTRA, "spectrum", spectrum)
-                return fft_conv.conv3d_fft(lhs, rhs, pads, spectrum=spectrum)
-        return conv3d_ops.conv_general_dilated_in(self.matmul_dtype)(
-            *args, precision, preferred_element_type)
+        pads = conv3d_ops.fft_pads(*args, preferred_element_type=preferred_element_type,
+                                   matmul_dtype=self.matmul_dtype)
+        cached = self.has_variable(FFT_SPECTRA, "spectrum")
+        storing = self.is_mutable_collection(FFT_SPECTRA) and not self.is_initializing()
+        if pads is None or not (cached or storing):
+            return conv3d_ops.conv_general_dilated_in(self.matmul_dtype)(
+                *args, precision, preferred_element_type)
+        if cached:
+            spectrum = self.get_variable(FFT_SPECTRA, "spectrum")
+        else:
+            spectrum = fft_conv.kernel_spectrum(lhs.shape, rhs, pads)
+            self.put_variable(FFT_SPECTRA, "spectrum", spectrum)
+        return fft_conv.conv3d_fft(lhs, rhs, pads, spectrum=spectrum)
 
 
 @functools.cache

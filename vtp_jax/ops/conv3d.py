@@ -352,10 +352,11 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
       [B, X', Y', Z', O], identical in layout and (up to summation order) in value to
       ``lax.conv_general_dilated``.
     """
-    if fft_pads(lhs, rhs, window_strides, padding, lhs_dilation, rhs_dilation,
-                dimension_numbers, feature_group_count, batch_group_count,
-                preferred_element_type) is not None:
-        return fft_conv.conv3d_fft(lhs, rhs, _pads(lhs, rhs, padding))
+    pads = fft_pads(lhs, rhs, window_strides, padding, lhs_dilation, rhs_dilation,
+                    dimension_numbers, feature_group_count, batch_group_count,
+                    preferred_element_type)
+    if pads is not None:
+        return fft_conv.conv3d_fft(lhs, rhs, pads)
     if not (rewrites_apply() and _fast_case(lhs, rhs, window_strides, lhs_dilation,
                                             rhs_dilation, dimension_numbers,
                                             feature_group_count, batch_group_count)):
@@ -377,12 +378,13 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
 
 def fft_pads(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
              dimension_numbers=None, feature_group_count=1, batch_group_count=1,
-             preferred_element_type=None):
-    """The explicit pads if ``conv_general_dilated`` runs this convolution through the FFT
-    (``vtp_jax.ops.fft_conv``), else None: where a kernel spectrum can be cached."""
-    if not (rewrites_apply() and _fast_case(lhs, rhs, window_strides, lhs_dilation,
-                                            rhs_dilation, dimension_numbers,
-                                            feature_group_count, batch_group_count)):
+             preferred_element_type=None, *, matmul_dtype: str = "float32"):
+    """The explicit pads if ``conv_general_dilated_in(matmul_dtype)`` runs this
+    convolution through the FFT (``vtp_jax.ops.fft_conv``), else None: where a kernel
+    spectrum can be cached."""
+    case = (lhs, rhs, window_strides, lhs_dilation, rhs_dilation, dimension_numbers,
+            feature_group_count, batch_group_count)
+    if not (rewrites_apply() and _fast_case(*case)) or _takes_matmuls(*case, matmul_dtype):
         return None
     pads = _pads(lhs, rhs, padding)
     return pads if _use_fft(lhs, rhs, pads, preferred_element_type) else None
@@ -459,6 +461,15 @@ def conv3d_matmuls(lhs, rhs, padding="SAME", *, dtype: str = "bfloat16"):
 MATMUL_MIN_CHANNELS = 128
 
 
+def _takes_matmuls(lhs, rhs, window_strides, lhs_dilation, rhs_dilation, dimension_numbers,
+                   feature_group_count, batch_group_count, dtype: str) -> bool:
+    """Whether ``conv_general_dilated_in(dtype)`` runs the conv as ``conv3d_matmuls``."""
+    return (dtype != "float32"
+            and _fast_case(lhs, rhs, window_strides, lhs_dilation, rhs_dilation,
+                           dimension_numbers, feature_group_count, batch_group_count)
+            and min(rhs.shape[3], rhs.shape[4]) >= MATMUL_MIN_CHANNELS)
+
+
 def conv_general_dilated_in(dtype: str):
     """A ``conv_general_dilated`` for ``flax.linen.Conv``: ``conv_general_dilated``
     (float32) or, for "bfloat16", ``conv3d_matmuls`` on the NDHWC stride-1 case with at
@@ -469,9 +480,9 @@ def conv_general_dilated_in(dtype: str):
     def conv(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
              dimension_numbers=None, feature_group_count=1, batch_group_count=1,
              precision=None, preferred_element_type=None):
-        if not (_fast_case(lhs, rhs, window_strides, lhs_dilation, rhs_dilation,
-                           dimension_numbers, feature_group_count, batch_group_count)
-                and min(rhs.shape[3], rhs.shape[4]) >= MATMUL_MIN_CHANNELS):
+        if not _takes_matmuls(lhs, rhs, window_strides, lhs_dilation, rhs_dilation,
+                              dimension_numbers, feature_group_count, batch_group_count,
+                              dtype):
             return conv_general_dilated(
                 lhs, rhs, window_strides, padding, lhs_dilation, rhs_dilation,
                 dimension_numbers, feature_group_count, batch_group_count, precision,

@@ -149,7 +149,7 @@ def _cached_fft(lhs, rhs, spectrum, pads):
 def _cached_fft_jvp(pads, primals, tangents):
     lhs, rhs, spectrum = primals
     d_lhs, d_rhs, _ = tangents  # the spectrum is derived data: no derivative of its own
-    out = _cached_fft(lhs, rhs, spectrum, pads)
+    out = _conv3d_fft(lhs, rhs, pads, spectrum)
     # Bilinear in (lhs, rhs): d(lhs * rhs) = d_lhs * rhs + lhs * d_rhs.
     d_out = (_conv3d_fft(d_lhs, rhs, pads, spectrum) + _conv3d_fft(lhs, d_rhs, pads, None))
     return out, d_out
