@@ -4,12 +4,15 @@ Every timed callable must block until its result is ready (``jax.block_until_rea
 JAX; PyTorch CPU ops are synchronous). Times are wall-clock seconds (``perf_counter``).
 """
 
+import dataclasses
 import os
 import resource
 import statistics
 import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
+
+import _cpu_load
 
 MATMUL_N = 4096  # float32 N x N x N matmul used as this CPU's reachable peak FLOP/s
 
@@ -55,26 +58,102 @@ def time_runs(fn: Callable[[], object], *, runs: int, warmup: int) -> list[float
     return [time_once(fn) for _ in range(runs)]
 
 
-def alternate(fns: Mapping[str, Callable[[], object]], *, runs: int,
-              warmup: int) -> dict[str, list[float]]:
-    """Times several callables run by run (a, b, a, b, ...) so load drifts hit all alike.
+@dataclasses.dataclass
+class Alternation:
+    """What ``alternate`` measured.
+
+    Attributes:
+      times: {name: [runs] seconds}; entry i of every list comes from kept round i.
+      rounds: rounds run (kept + discarded).
+      discarded: rounds dropped because other processes used the CPU during them.
+      foreign_share: for each kept round, the share of the CPUs' time that other
+        processes took during its block of rounds; NaN where /proc could not be read.
+      clean: False when ``max_rounds`` ran out and disturbed rounds (the least disturbed
+        first) had to fill the ``runs``.
+    """
+
+    times: dict[str, list[float]]
+    rounds: int
+    discarded: int
+    foreign_share: list[float]
+    clean: bool
+
+    def summary(self) -> dict:
+        """The JSON fields of a run (everything but ``times``)."""
+        return {"rounds": self.rounds, "discarded_rounds": self.discarded,
+                "foreign_cpu_share": self.foreign_share, "clean": self.clean}
+
+
+def alternate(fns: Mapping[str, Callable[[], object]], *, runs: int, warmup: int,
+              max_rounds: int | None = None,
+              max_foreign_share: float = _cpu_load.MAX_FOREIGN_SHARE,
+              min_block_s: float = _cpu_load.MIN_BLOCK_S,
+              counters: Callable[[], _cpu_load.CpuCounters | None] = _cpu_load.read_counters,
+              cpus: int | None = None) -> Alternation:
+    """Times several callables run by run (a, b, a, b, ...) so load drifts hit all alike,
+    and drops the rounds during which other processes used the CPU.
+
+    Rounds (every callable once) are judged in blocks of consecutive rounds lasting at
+    least ``min_block_s``, since the CPU counters count 10 ms ticks and a small preset's
+    round lasts a few ms: a block whose foreign CPU time is more than rounding and more
+    than ``max_foreign_share`` of the CPUs' time (``_cpu_load.disturbed``) is discarded
+    whole, and more rounds are run. Dropping whole rounds keeps every kept entry a pair.
 
     Args:
       fns: {name: blocking callable}.
-      runs: timed rounds; round i runs every callable once, in the given order.
+      runs: rounds to keep; round i runs every callable once, in the given order.
       warmup: untimed rounds first.
+      max_rounds: most rounds to run in all (default ``3 * runs``).
+      max_foreign_share: see ``_cpu_load.disturbed``.
+      min_block_s: shortest block of rounds judged together.
+      counters: reads the CPU counters (tests pass a fake); None from it turns
+        discarding off.
+      cpus: CPUs the counters cover (default ``os.cpu_count()``).
 
     Returns:
-      {name: [runs] seconds}; entry i of every list comes from round i (a pair).
+      An ``Alternation``.
     """
+    if runs < 1:
+        raise ValueError(f"alternate (benchmarks/_timing.py): runs must be >= 1, got {runs}")
+    max_rounds = 3 * runs if max_rounds is None else max(max_rounds, runs)
+    cpus = cpus or os.cpu_count() or 1
     for _ in range(warmup):
         for fn in fns.values():
             fn()
-    times = {name: [] for name in fns}
-    for _ in range(runs):
-        for name, fn in fns.items():
-            times[name].append(time_once(fn))
-    return times
+    kept, dropped, rounds = [], [], 0  # (times, foreign share of the block) per round
+    while len(kept) < runs and rounds < max_rounds:
+        block, before, start = [], counters(), time.perf_counter()
+        while not block or (time.perf_counter() - start < min_block_s
+                            and len(kept) + len(block) < runs and rounds < max_rounds):
+            block.append({name: time_once(fn) for name, fn in fns.items()})
+            rounds += 1
+        wall, after = time.perf_counter() - start, counters()
+        if before is None or after is None:
+            kept += [(times, float("nan")) for times in block]
+            continue
+        foreign = _cpu_load.foreign_cpu_s(before, after)
+        busy = _cpu_load.disturbed(foreign, wall, cpus, max_share=max_foreign_share)
+        (dropped if busy else kept).extend((times, foreign / (cpus * wall)) for times in block)
+    clean = len(kept) == runs
+    if not clean:
+        kept += sorted(dropped, key=lambda r: r[1])[:runs - len(kept)]
+    return Alternation(
+        times={name: [t[name] for t, _ in kept] for name in fns}, rounds=rounds,
+        discarded=rounds - len(kept), foreign_share=[f for _, f in kept], clean=clean)
+
+
+DROPPED_LEGEND = (
+    f"dropped: rounds discarded and rerun because other processes took more than "
+    f"{100 * _cpu_load.MAX_FOREIGN_SHARE:.0f} % of the CPUs' time during them "
+    f"(benchmarks/_cpu_load.py); '!': too many, so the least disturbed were kept")
+
+
+def dropped_cell(summary: Mapping | None) -> str | None:
+    """The tables' "dropped" cell of an ``Alternation.summary()``: rounds discarded for
+    foreign CPU use, with "!" when too many were and disturbed rounds had to be kept."""
+    if summary is None:
+        return None
+    return f"{summary['discarded_rounds']}{'' if summary['clean'] else '!'}"
 
 
 def pair_ratios(slow: Sequence[float], fast: Sequence[float]) -> list[float]:

@@ -35,6 +35,7 @@ import numpy as np
 import optax
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import _cpu_load  # noqa: E402
 import _timing  # noqa: E402
 
 from vtp_jax.geometry.voxels import VoxelGrid  # noqa: E402
@@ -197,7 +198,9 @@ def bench_preset(preset, args, peaks):
     phases = ["forward"] if args.forward_only else ["forward", "train"]
     for phase in phases:
         fns = {fw: built[fw][1 if phase == "forward" else 2] for fw in frameworks}
-        times = _timing.alternate(fns, runs=args.runs, warmup=args.warmup)
+        measured = _timing.alternate(fns, runs=args.runs, warmup=args.warmup)
+        times = measured.times
+        result[f"{phase}_rounds"] = measured.summary()
         flops = built["jax"][0].get(f"flops_{phase}") if "jax" in built else None
         for fw in frameworks:
             t = _timing.median(times[fw])
@@ -221,7 +224,8 @@ def _rows(results, phases):
         for phase in phases:
             row = {"preset": r["preset"], "P": r["batch"], "phase": phase,
                    "speedup": r.get(f"{phase}_speedup"), "target": target_speedup,
-                   "pairs IQR": _timing.format_range(r.get(f"{phase}_speedup_runs", []))}
+                   "pairs IQR": _timing.format_range(r.get(f"{phase}_speedup_runs", [])),
+                   "dropped": _timing.dropped_cell(r.get(f"{phase}_rounds"))}
             for fw in ("jax", "torch"):
                 if fw in r:
                     row[f"{fw} ms"] = 1e3 * r[fw][f"{phase}_s"]
@@ -275,17 +279,19 @@ def main():
             print(f"{fw} float32 {_timing.MATMUL_N}^2 matmul: {peaks[fw] / 1e9:.1f} GFLOP/s")
     results = [bench_preset(preset, args, peaks) for preset in args.preset]
     phases = ["forward"] if args.forward_only else ["forward", "train"]
-    columns = ["preset", "P", "phase", "jax ms", "torch ms", "speedup", "pairs IQR", "target",
-               "GFLOP",
-               "jax %peak", "torch %peak", "target %peak", "compile s", "XLA MB"]
+    columns = ["preset", "P", "phase", "jax ms", "torch ms", "speedup", "pairs IQR", "dropped",
+               "target", "GFLOP", "jax %peak", "torch %peak", "target %peak", "compile s",
+               "XLA MB"]
     _timing.print_table(_rows(results, phases), [
         c for c in columns if c not in ("torch ms", "pairs IQR") or "torch" in frameworks])
+    print(_timing.DROPPED_LEGEND)
     print(f"peak RSS {_timing.peak_rss_mb():.0f} MiB; load average before {load_before}, "
           f"after {_timing.load_average()}")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({
             "versions": versions, "platform": platform.platform(), "cpu_count": _cpu_count(),
+            "max_foreign_share": _cpu_load.MAX_FOREIGN_SHARE,
             "load_average_before": load_before, "load_average_after": _timing.load_average(),
             "matmul_flops_per_s": peaks, "runs": args.runs, "warmup": args.warmup,
             **settings, "results": results}, indent=2))

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import _cpu_load  # noqa: E402
 import _timing  # noqa: E402
 
 from vtp_jax.data.calibration import load_calibration  # noqa: E402
@@ -169,12 +170,15 @@ def bench_preset(preset, args, heatmaps, cameras):
             fn()
     if torch_stages is not None:
         torch_stages.clear()  # only the timed runs below count
-    times = _timing.alternate(fns, runs=args.runs, warmup=0)
+    measured = _timing.alternate(fns, runs=args.runs, warmup=0)
+    times = measured.times
+    result["rounds"] = measured.summary()
     for fw in frameworks:
         t = _timing.median(times[fw])
         result[fw].update(frame_s=t, frames_per_s=1.0 / t, frame_runs_s=times[fw])
     if torch_stages is not None:
-        stages = {name: torch_stages.get(name, 0.0) / args.runs for name in STAGES}
+        # Every round run adds to the stage clocks, the discarded ones too.
+        stages = {name: torch_stages.get(name, 0.0) / measured.rounds for name in STAGES}
         total = sum(stages.values())
         result["torch"]["stages_s"] = stages
         result["torch"]["stage_shares"] = {n: s / total for n, s in stages.items()}
@@ -211,7 +215,8 @@ def main():
     rows = []
     for r in results:
         row = {"preset": r["preset"], "speedup": r.get("speedup"), "target": TARGET_SPEEDUP,
-               "pairs IQR": _timing.format_range(r.get("speedup_runs", []))}
+               "pairs IQR": _timing.format_range(r.get("speedup_runs", [])),
+               "dropped": _timing.dropped_cell(r.get("rounds"))}
         for fw in ("jax", "torch"):
             if fw in r:
                 row[f"{fw} frame ms"] = 1e3 * r[fw]["frame_s"]
@@ -221,17 +226,18 @@ def main():
         row["jax compile s"] = r.get("jax", {}).get("compile_frame_s")
         rows.append(row)
     columns = ["preset", "jax frame ms", "jax fps", "torch frame ms", "torch fps", "speedup",
-               "pairs IQR", "target", "jax compile s"]
+               "pairs IQR", "dropped", "target", "jax compile s"]
     _timing.print_table(rows, columns)
     share_cols = ["preset"] + [f"{fw} {s} %" for fw in ("jax", "torch") for s in STAGES]
     _timing.print_table(rows, [c for c in share_cols if c == "preset" or any(c in r for r in rows)])
+    print(_timing.DROPPED_LEGEND)
     print(f"peak RSS {_timing.peak_rss_mb():.0f} MiB; load average before {load_before}, "
           f"after {_timing.load_average()}")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({
             "jax": jax.__version__, "device": str(jax.devices()[0]),
-            **settings,
+            **settings, "max_foreign_share": _cpu_load.MAX_FOREIGN_SHARE,
             "load_average_before": load_before, "load_average_after": _timing.load_average(),
             "rss_peak_mb": _timing.peak_rss_mb(), "runs": args.runs, "results": results},
             indent=2))
