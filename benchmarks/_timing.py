@@ -244,7 +244,8 @@ def add_host_memory_flag(parser) -> None:
     prints and returns whether the kept-heap policy is in force."""
     parser.add_argument("--default-malloc", action="store_true",
                         help="glibc's default malloc policy (big blocks mapped anew on "
-                             "every allocation), not vtp_jax.host_memory's kept heap")
+                             "every allocation) and JAX's async CPU dispatch, not "
+                             "vtp_jax.host_memory's kept heap")
 
 
 def apply_host_memory_flag(args) -> bool:

@@ -13,6 +13,7 @@ import os
 import shutil
 import subprocess
 import sys
+import warnings
 from unittest import mock
 
 import jax
@@ -78,7 +79,11 @@ def worked_example(checkpoint, tmp_path_factory):
 def _run_main(capsys, argv):
     """(exit code, stdout, stderr) of ``predict.main(argv)``."""
     try:
-        code = predict.main(argv)
+        with warnings.catch_warnings():
+            # In this process JAX has started long before main() sets its memory policy.
+            warnings.filterwarnings("ignore", "vtp_jax.host_memory.keep_freed_host_memory",
+                                    RuntimeWarning)
+            code = predict.main(argv)
     except SystemExit as e:
         code = e.code
     captured = capsys.readouterr()

@@ -11,21 +11,39 @@ session 8). Serving those blocks from the heap and never trimming it keeps the p
 mapped: the process then holds its peak footprint until it exits, which a training or
 evaluation process reaches in its first step anyway.
 
+Two more things keep XLA's own buffers in that heap (benchmarks/RESULTS.md, session 13):
+
+- The threshold is the largest glibc accepts (``MMAP_THRESHOLD_BYTES``, 2 GiB - 1): the
+  released head's training step has a 1.39 GiB temporary buffer.
+- JAX's CPU client runs computations inline, on the calling thread, instead of handing
+  them to a dispatch thread (``jax_cpu_enable_async_dispatch=False``). glibc gives every
+  other thread its own arena of 64 MiB heaps, and a larger block requested there is
+  always mapped anew, whatever the threshold: with async dispatch the cpu-small head's
+  91 MB buffer was mapped and zero-filled on every step (21,700 page faults per step),
+  the released head's 1.4 GB (400,000). Inline, the block comes from the main heap:
+  0 and 16,000 page faults. The caller waits for the result where it would otherwise
+  block on it; the work itself still runs on XLA's thread pool. It only takes effect
+  before JAX's CPU backend starts (``keep_freed_host_memory`` warns otherwise), and
+  only for the CPU client.
+
 ``train.py``, ``evaluate.py``, ``vtp-predict`` and the benchmarks call
-:func:`keep_freed_host_memory` at start; ``VTP_KEEP_FREED_MEMORY=0`` turns it off. It is
-a no-op (returning False) off Linux, without glibc, or when glibc refuses the setting.
+:func:`keep_freed_host_memory` at start; ``VTP_KEEP_FREED_MEMORY=0`` turns it all off.
+It is a no-op (returning False) off Linux, without glibc, or when glibc refuses the
+setting.
 """
 
 import ctypes
 import os
 import platform
+import warnings
 
 
 # mallopt parameters (glibc's malloc.h).
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
-# Blocks up to this size come from the heap (larger ones, rare, are still mapped anew).
-MMAP_THRESHOLD_BYTES = 2 ** 30
+# Blocks up to this size come from the heap (larger ones are still mapped anew); mallopt
+# takes a C int, so this is the most it can be.
+MMAP_THRESHOLD_BYTES = 2 ** 31 - 1
 # Free memory at the top of the heap is returned to the system only above this size.
 TRIM_THRESHOLD_BYTES = 2 ** 31 - 1
 
@@ -33,7 +51,8 @@ ENV_SWITCH = "VTP_KEEP_FREED_MEMORY"
 
 
 def keep_freed_host_memory() -> bool:
-    """Sets glibc's mmap and trim thresholds (module doc) for this process.
+    """Sets glibc's mmap and trim thresholds for this process and makes JAX's CPU client
+    run computations inline (module doc). Call it before the first JAX computation.
 
     Returns:
       True if the policy is now in force; False when it is switched off
@@ -52,5 +71,26 @@ def keep_freed_host_memory() -> bool:
         return False
     mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
     # mallopt returns 1 on success, 0 on a refused value.
-    return (mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES) == 1
-            and mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES) == 1)
+    if not (mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES) == 1
+            and mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES) == 1):
+        return False
+    _run_cpu_computations_inline()
+    return True
+
+
+def _run_cpu_computations_inline() -> None:
+    """``jax_cpu_enable_async_dispatch=False`` (module doc), if JAX's backends have not
+    started yet; a warning if they have, since the CPU client reads it once."""
+    import jax
+    from jax._src import xla_bridge
+
+    if not jax.config.read("jax_cpu_enable_async_dispatch"):
+        return
+    if xla_bridge.backends_are_initialized():
+        warnings.warn(
+            "vtp_jax.host_memory.keep_freed_host_memory: JAX's backends have started, so "
+            "CPU computations keep their async dispatch and XLA's buffers larger than 64 "
+            "MiB are mapped anew on every run; call it before the first JAX computation",
+            RuntimeWarning, stacklevel=3)
+        return
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
