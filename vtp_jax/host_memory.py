@@ -82,11 +82,14 @@ def _run_cpu_computations_inline() -> None:
     """``jax_cpu_enable_async_dispatch=False`` (module doc), if JAX's backends have not
     started yet; a warning if they have, since the CPU client reads it once."""
     import jax
-    from jax._src import xla_bridge
 
     if not jax.config.read("jax_cpu_enable_async_dispatch"):
         return
-    if xla_bridge.backends_are_initialized():
+    try:  # a private function: should it go, the update below is merely late at worst
+        from jax._src.xla_bridge import backends_are_initialized
+    except ImportError:
+        backends_are_initialized = lambda: False  # noqa: E731
+    if backends_are_initialized():
         warnings.warn(
             "vtp_jax.host_memory.keep_freed_host_memory: JAX's backends have started, so "
             "CPU computations keep their async dispatch and XLA's buffers larger than 64 "
