@@ -143,9 +143,10 @@ def alternate(fns: Mapping[str, Callable[[], object]], *, runs: int, warmup: int
 
 
 DROPPED_LEGEND = (
-    f"dropped: rounds discarded and rerun because other processes took more than "
-    f"{100 * _cpu_load.MAX_FOREIGN_SHARE:.0f} % of the CPUs' time during them "
-    f"(benchmarks/_cpu_load.py); '!': too many, so the least disturbed were kept")
+    f"dropped: rounds discarded and rerun because other processes (or other VMs, as "
+    f"steal time) took more than {100 * _cpu_load.MAX_FOREIGN_SHARE:.0f} % of the CPUs' "
+    f"time during them (benchmarks/_cpu_load.py); '!': too many, so the least disturbed "
+    f"were kept")
 
 
 def dropped_cell(summary: Mapping | None) -> str | None:
