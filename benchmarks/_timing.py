@@ -65,7 +65,6 @@ class Alternation:
     Attributes:
       times: {name: [runs] seconds}; entry i of every list comes from kept round i.
       rounds: rounds run (kept + discarded).
-      discarded: rounds dropped because other processes used the CPU during them.
       foreign_share: for each kept round, the share of the CPUs' time that other
         processes took during its block of rounds; NaN where /proc could not be read.
       clean: False when ``max_rounds`` ran out and disturbed rounds (the least disturbed
@@ -74,9 +73,13 @@ class Alternation:
 
     times: dict[str, list[float]]
     rounds: int
-    discarded: int
     foreign_share: list[float]
     clean: bool
+
+    @property
+    def discarded(self) -> int:
+        """Rounds dropped because other processes used the CPU during them."""
+        return self.rounds - len(self.foreign_share)
 
     def summary(self) -> dict:
         """The JSON fields of a run (everything but ``times``)."""
@@ -139,7 +142,7 @@ def alternate(fns: Mapping[str, Callable[[], object]], *, runs: int, warmup: int
         kept += sorted(dropped, key=lambda r: r[1])[:runs - len(kept)]
     return Alternation(
         times={name: [t[name] for t, _ in kept] for name in fns}, rounds=rounds,
-        discarded=rounds - len(kept), foreign_share=[f for _, f in kept], clean=clean)
+        foreign_share=[f for _, f in kept], clean=clean)
 
 
 DROPPED_LEGEND = (

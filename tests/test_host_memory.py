@@ -36,16 +36,23 @@ glibc_linux = pytest.mark.skipif(
     reason="the policy is glibc's (elsewhere it is a no-op, tested below)")
 
 
-def _probe(apply: bool, env_switch: str | None = None) -> tuple[str, int]:
+def _run_probe(code: str, env_switch: str | None = None, timeout: int = 120):
+    """``code`` in a fresh CPU-only Python (warnings shown), with the policy's switch unset
+    or set to ``env_switch``; the finished process."""
     import os
 
     env = dict(os.environ)
     env.pop(host_memory.ENV_SWITCH, None)
     if env_switch is not None:
         env[host_memory.ENV_SWITCH] = env_switch
-    out = subprocess.run([sys.executable, "-c", _PROBE.format(apply=apply)], cwd=REPO_ROOT,
-                         env=env, capture_output=True, text=True, timeout=120, check=True)
-    applied, kept = out.stdout.split()
+    env["JAX_PLATFORMS"] = "cpu"
+    return subprocess.run([sys.executable, "-W", "always", "-c", code], cwd=REPO_ROOT,
+                          env=env, capture_output=True, text=True, timeout=timeout,
+                          check=True)
+
+
+def _probe(apply: bool, env_switch: str | None = None) -> tuple[str, int]:
+    applied, kept = _run_probe(_PROBE.format(apply=apply), env_switch).stdout.split()
     return applied, int(kept)
 
 
@@ -87,14 +94,7 @@ print(applied, round(temp_mib), min(faults), jax.config.read("jax_cpu_enable_asy
 
 
 def _xla_probe(apply: bool, before: str = "") -> list[str]:
-    import os
-
-    env = dict(os.environ)
-    env.pop(host_memory.ENV_SWITCH, None)
-    env["JAX_PLATFORMS"] = "cpu"
-    out = subprocess.run(
-        [sys.executable, "-W", "always", "-c", _XLA_PROBE.format(apply=apply, before=before)],
-        cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=300, check=True)
+    out = _run_probe(_XLA_PROBE.format(apply=apply, before=before), timeout=300)
     return out.stdout.split() + [out.stderr]
 
 
@@ -124,8 +124,7 @@ def test_entry_points_start_no_jax_backend_at_import(module):
     probe = (f"import {module}\n"
              "from jax._src import xla_bridge\n"
              "print(xla_bridge.backends_are_initialized())")
-    out = subprocess.run([sys.executable, "-c", probe], cwd=REPO_ROOT, capture_output=True,
-                         text=True, timeout=300, check=True)
+    out = _run_probe(probe, timeout=300)
     assert out.stdout.split()[-1] == "False", out.stdout + out.stderr
 
 
