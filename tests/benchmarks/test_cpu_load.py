@@ -7,6 +7,7 @@ import pathlib
 import subprocess
 import sys
 import time
+import types
 
 import pytest
 
@@ -66,13 +67,26 @@ def _fake_counters(foreign_ticks_per_block):
     return counters
 
 
-def test_alternate_reruns_a_disturbed_round_and_keeps_pairs_aligned():
+@pytest.fixture
+def sleep(monkeypatch):
+    """A fake clock for ``_timing``: time passes only when a timed callable "sleeps", so
+    the rounds' times and the blocks' lengths do not depend on the machine's load."""
+    now = [0.0]
+    monkeypatch.setattr(_timing, "time", types.SimpleNamespace(perf_counter=lambda: now[0]))
+
+    def advance(seconds):
+        now[0] += seconds
+
+    return advance
+
+
+def test_alternate_reruns_a_disturbed_round_and_keeps_pairs_aligned(sleep):
     log = []
 
     def slow_in_round(name, slow_round):
         def fn():
             log.append(name)
-            time.sleep(0.03 if (len(log) - 1) // 2 == slow_round else 0.001)
+            sleep(0.03 if (len(log) - 1) // 2 == slow_round else 0.001)
         return fn
 
     # Round 1 (0-based) is slow for both and disturbed: it must go, as a pair.
@@ -86,8 +100,8 @@ def test_alternate_reruns_a_disturbed_round_and_keeps_pairs_aligned():
     assert _timing.dropped_cell(measured.summary()) == "1"
 
 
-def test_short_rounds_are_judged_and_dropped_in_blocks():
-    fns = {"a": lambda: time.sleep(0.002), "b": lambda: time.sleep(0.002)}
+def test_short_rounds_are_judged_and_dropped_in_blocks(sleep):
+    fns = {"a": lambda: sleep(0.002), "b": lambda: sleep(0.002)}
     # The first block (at least 40 ms: several rounds) is disturbed, the next ones not.
     measured = _timing.alternate(fns, runs=12, warmup=0, min_block_s=0.04,
                                  counters=_fake_counters([50, 0, 0, 0, 0, 0]), cpus=2)
@@ -96,12 +110,12 @@ def test_short_rounds_are_judged_and_dropped_in_blocks():
     assert measured.foreign_share == [0.0] * 12
 
 
-def test_alternate_keeps_the_least_disturbed_when_rounds_run_out():
+def test_alternate_keeps_the_least_disturbed_when_rounds_run_out(sleep):
     calls = []
 
     def fn():  # round r sleeps r + 1 ms, so a kept time tells its round
         calls.append(None)
-        time.sleep(0.001 * len(calls))
+        sleep(0.001 * len(calls))
 
     measured = _timing.alternate({"a": fn}, runs=2, warmup=0, max_rounds=4, min_block_s=0.0,
                                  counters=_fake_counters([900, 700, 30, 50]), cpus=2)
