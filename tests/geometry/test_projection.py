@@ -1,6 +1,8 @@
 """Tests of vtp_jax.geometry.projection (the project layer) against a loop-based numpy
 transcription of VoxelPose's ProjectLayer on the real Shelf rig."""
 
+import re
+
 import cv2
 import jax
 import jax.numpy as jnp
@@ -208,7 +210,7 @@ def test_gradients_wrt_heatmaps(shelf, getkey):
         cams = stack_cameras(shelf)
         hm = random_heatmaps(getkey(), joints=1, wh=(25, 19)).astype(jnp.float64) * 0.8 + 0.1
         fn = jax.jit(lambda x: aggregate_views(x, cams, grid, input_wh=(100, 76)))
-        check_grads(fn, (hm,), order=1, modes=["rev"])
+        check_grads(fn, (hm,), order=1, modes=["fwd", "rev"])
         assert float(jnp.abs(jax.jit(jax.grad(lambda x: jnp.sum(fn(x))))(hm)).sum()) > 0
         stopped = jax.jit(jax.grad(lambda x: jnp.sum(aggregate_views(
             x, cams, grid, input_wh=(100, 76), stop_gradient=True))))(hm)
@@ -230,6 +232,30 @@ def test_jit_equals_eager_and_vmap_over_center(shelf, getkey):
         moved = cube.with_center(tuple(np.asarray(centers[i])))
         np.testing.assert_allclose(np.asarray(batched[i]),
                                    ref_aggregate(hm, shelf, moved, SHELF_INPUT_WH), atol=2e-4)
+
+
+def test_cube_is_computed_apart_from_a_transposing_consumer(shelf, getkey):
+    # The CPN's FFT front conv pads the cube channels-first; fused into that pad, XLA
+    # redid every view's gathers once per joint (156 ms of a 890 ms Shelf frame).
+    hm = random_heatmaps(getkey(), joints=17)
+    cams = stack_cameras(shelf)
+    grid = VoxelGrid((450.0, -320.0, 800.0), (8000.0, 8000.0, 2000.0), (16, 16, 8))
+
+    def padded_channels_first(x):
+        cube = aggregate_views(x, cams, grid, input_wh=SHELF_INPUT_WH, channels_last=True)
+        return jnp.pad(jnp.moveaxis(cube, -1, 0), 2)  # [J+4, X+4, Y+4, Z+4]
+
+    compiled = jax.jit(padded_channels_first).lower(hm).compile()
+    computations = re.split(r"\n(?=\S)", compiled.as_text())
+    gathering = [c for c in computations if " gather(" in c]
+    assert gathering, "expected the bilinear sampling to compile to gathers"
+    for computation in gathering:
+        name = computation.split(None, 1)[0]
+        assert " pad(" not in computation and " transpose(" not in computation, (
+            f"{name} gathers from the heatmaps inside the consumer's pad/transpose")
+    np.testing.assert_allclose(
+        np.asarray(compiled(hm))[2:-2, 2:-2, 2:-2, 2:-2],
+        ref_aggregate(hm, shelf, grid, SHELF_INPUT_WH), atol=2e-4)
 
 
 def test_sample_heatmap_bilinear_matches_scipy(getkey):

@@ -105,6 +105,28 @@ def _sample_view(flat: jax.Array, camera: Camera, points_mm: jax.Array, *,
     return _gather_bilinear(flat, su, sv, hm_w, hm_h), mask
 
 
+@jax.custom_jvp
+def _fusion_barrier(x: jax.Array) -> jax.Array:
+    """``x`` [N, J] unchanged, computed apart from its consumers.
+
+    Fused into a consumer that reads the cube in another layout (the CPN's FFT front
+    conv pads it channels-first), XLA recomputes the projections and 4-corner gathers
+    once per joint, with strided reads: in VTPNet's Shelf frame (80x80x20, 5 views) that
+    one fusion took 156 of the frame's 890 ms on a 2-core CPU. ``optimization_barrier``
+    does not stop it (XLA's CPU pipeline expands it before fusion); a dot is never fused
+    into a loop, so a product with the identity materialises ``x``: 2 N J^2 FLOPs, and
+    exact for finite ``x`` at HIGHEST precision (no TF32 rounding on GPUs).
+    """
+    eye = jnp.eye(x.shape[-1], dtype=x.dtype)
+    return jnp.matmul(x, eye, precision=jax.lax.Precision.HIGHEST)
+
+
+@_fusion_barrier.defjvp
+def _fusion_barrier_jvp(primals, tangents):
+    # The identity on tangents: no product with the identity in the backward pass.
+    return _fusion_barrier(*primals), tangents[0]
+
+
 def aggregate_views(heatmaps: jax.Array, cameras: Camera, grid: VoxelGrid, *,
                     input_wh: tuple[int, int], center_mm: jax.Array | None = None,
                     view_valid: jax.Array | None = None, align_corners: bool = True,
@@ -175,6 +197,7 @@ def aggregate_views(heatmaps: jax.Array, cameras: Camera, grid: VoxelGrid, *,
                                        for i in range(num_views)])  # [N]
     cube = total / (count[:, None] + COUNT_EPS)  # [N, J]
     cube = jnp.clip(jnp.where(jnp.isnan(cube), 0.0, cube), 0.0, 1.0)
+    cube = _fusion_barrier(cube)  # [N, J]
     if channels_last:
         return cube.reshape(*grid.shape, num_joints)  # [X, Y, Z, J]
     return cube.T.reshape(num_joints, *grid.shape)  # [J, X, Y, Z]
