@@ -135,6 +135,29 @@ def test_eval_one_at_a_time_equals_batched(tiny):
     np.testing.assert_array_equal(evaluate(cubes, valid), batched)
 
 
+def test_attention_groups_for_training_only_in_training(tiny, monkeypatch):
+    """The head asks ``sinkhorn_attention`` for its training grouping of query buckets
+    only when training, and lets a user's ``query_groups`` option win."""
+    from vtp_jax.ops import attention as att
+
+    head, cubes, valid, variables, _, _ = tiny
+    seen = []
+    real = att.default_query_groups
+    monkeypatch.setattr(att, "default_query_groups",
+                        lambda *a, **kw: seen.append(kw["training"]) or real(*a, **kw))
+    rngs = {"dropout": jax.random.key(1), "gumbel": jax.random.key(2)}
+    jax.eval_shape(lambda v: head.apply(v, cubes, valid, train=True, rngs=rngs,
+                                        mutable=["batch_stats"]), variables)  # traces only
+    assert seen and all(seen)
+    seen.clear()
+    jax.eval_shape(lambda v: head.apply(v, cubes, valid, train=False), variables)
+    assert seen and not any(seen)
+    seen.clear()
+    fixed = head.clone(attention_options={"query_groups": 2})
+    jax.eval_shape(lambda v: fixed.apply(v, cubes, valid, train=False), variables)
+    assert not seen
+
+
 @pytest.mark.parametrize("eval_chunk", [1, 3, 4, None])
 def test_eval_chunks_equal_the_whole_batch_under_jit_and_vmap(tiny, eval_chunk):
     """``eval_chunk`` scans the eval forward over chunks of proposals (3 pads 4 to 6):

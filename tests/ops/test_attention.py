@@ -218,13 +218,35 @@ def test_jit_vmap_and_keys(getkey):
 
 
 def test_query_groups_policy():
+    groups = att.default_query_groups
     # cpu-small (2 heads, 64 buckets of 64 queries, 128 keys, D 32): 67 MFLOP of logits.
-    assert att.query_groups(2, 64, 64, 128, 32, backend="cpu") == 16
+    assert groups(2, 64, 64, 128, 32, backend="cpu") == 16
+    # ... but evaluated only, one group: no backward to run concurrently.
+    assert groups(2, 64, 64, 128, 32, backend="cpu", training=False) == 1
+    # released (4 heads, 225 buckets of 120, 240 keys, D 64): 3.3 GFLOP, grouped either way.
+    assert groups(4, 225, 120, 240, 64, backend="cpu") == 16
+    assert groups(4, 225, 120, 240, 64, backend="cpu", training=False) == 16
     # cpu-tiny (16 buckets of 32, 64 keys, D 16): 2 MFLOP, not worth the extra thunks.
-    assert att.query_groups(2, 16, 32, 64, 16, backend="cpu") == 1
-    assert att.query_groups(2, 64, 64, 128, 32, backend="gpu") == 1
-    assert att.query_groups(4, 10, 1000, 2000, 64, backend="cpu") == 10  # <= buckets
-    assert att.query_groups(4, 8, 1000, 2000, 64, backend="cpu") == 1  # 8 run serially
+    assert groups(2, 16, 32, 64, 16, backend="cpu") == 1
+    assert groups(2, 64, 64, 128, 32, backend="gpu") == 1
+    assert groups(4, 10, 1000, 2000, 64, backend="cpu") == 10  # <= buckets
+    assert groups(4, 8, 1000, 2000, 64, backend="cpu") == 1  # 8 run serially
+
+
+def test_explicit_query_groups_give_the_same_values(getkey):
+    q, k, v = (jax.random.normal(getkey(), (512, 2, 8)) for _ in range(3))
+    key = getkey()
+
+    def run(groups):
+        return jax.jit(lambda q, k, v: att.sinkhorn_attention(
+            q, k, v, bucket_size=32, key=key, query_groups=groups))(q, k, v)
+
+    want = run(1)
+    for groups in ("train", "eval", 3, 16, 99):  # 99: clipped to the 16 buckets
+        np.testing.assert_allclose(run(groups), want, rtol=1e-6, atol=1e-6)
+    for bad in (0, -2, "fast", True, 2.0):
+        with pytest.raises(ValueError, match="query_groups must be one of"):
+            att.sinkhorn_attention(q, k, v, bucket_size=32, key=key, query_groups=bad)
 
 
 def test_default_groups_equal_one_group_under_jit_vmap_grad(getkey, force_groups):
@@ -233,7 +255,7 @@ def test_default_groups_equal_one_group_under_jit_vmap_grad(getkey, force_groups
     qs, ks, vs = (jax.random.normal(getkey(), (2, 2048, 2, 32)) for _ in range(3))
     keys = jax.random.split(getkey(), 2)
     if jax.default_backend() == "cpu":
-        assert att.query_groups(2, 64, 32, 64, 32) == 16
+        assert att.default_query_groups(2, 64, 32, 64, 32) == 16
 
     def loss(q, k, v, key):
         return jnp.sum(jnp.sin(att.sinkhorn_attention(q, k, v, bucket_size=32, key=key)))

@@ -120,10 +120,14 @@ class VTPHead(nn.Module):
     bn_axis_name: str | None = None
     eval_chunk: int | None = 1
 
-    def _attention_options(self) -> dict[str, Any]:
+    def _attention_options(self, train: bool) -> dict[str, Any]:
         options = dict(self.attention_options or {})
         if isinstance(self.attention, str) and self.attention in _BUCKETED:
             options.setdefault("bucket_size", self.bucket_size)
+        if self.attention == "sinkhorn":
+            # Only a training call is differentiated: the CPU groups of query buckets
+            # pay off in the backward (vtp_jax.ops.attention.QUERY_GROUPS).
+            options.setdefault("query_groups", "train" if train else "eval")
         return options
 
     def _conv_branch(self, x, valid, train):
@@ -149,7 +153,7 @@ class VTPHead(nn.Module):
         tokens = nn.Dropout(self.dropout_rate)(tokens, deterministic=not train)
         tokens = SinkhornTransformer(
             depth=self.depth, dim=self.embed_dim, heads=self.heads, attention=self.attention,
-            attention_options=self._attention_options(), remat=self.remat,
+            attention_options=self._attention_options(train), remat=self.remat,
             matmul_dtype=self.matmul_dtype, name="transformer")(
                 tokens, deterministic=not (train or self.stochastic_eval))
         return tokens.reshape(p, *self.cube_shape, self.embed_dim)  # [P, X, Y, Z, E]

@@ -29,8 +29,15 @@ SORT_NETS = ("attention", "simple")
 # step (benchmarks/RESULTS.md, session 10). Groups only pay for their extra thunks
 # above ``QUERY_GROUPS_MIN_FLOPS`` of logits work per sequence (cpu-tiny's 2 MFLOP ran
 # its training step slower grouped); other backends run one group.
+# A forward-only call (evaluation) has no backward whose products the groups could run
+# concurrently, and below ``EVAL_QUERY_GROUPS_MIN_FLOPS`` the groups' split and
+# concatenation cost more than they bring: cpu-small's head forward ran 1.11x faster
+# in one group (1.08-1.18x), while its training step was the same either way
+# (0.92-1.01x; the 2-core AMD EPYC Zen 4, RESULTS.md session 14).
 QUERY_GROUPS = {"cpu": 16}
 QUERY_GROUPS_MIN_FLOPS = 16e6
+EVAL_QUERY_GROUPS_MIN_FLOPS = 1e9
+QUERY_GROUPING_MODES = ("train", "eval")
 
 
 def _check_qkv(name: str, q: jax.Array, k: jax.Array, v: jax.Array) -> None:
@@ -131,6 +138,7 @@ def sinkhorn_attention(
     causal: bool = False,
     sort_net: str = "attention",
     sort_weight: jax.Array | None = None,
+    query_groups: int | str = "train",
 ) -> jax.Array:
     """Sparse Sinkhorn bucket attention of ``sinkhorn-transformer`` 0.11.4 (VTP's attention).
 
@@ -171,6 +179,10 @@ def sinkhorn_attention(
       causal: not implemented (VTP is non-causal); True raises NotImplementedError.
       sort_net: "attention" (mean-pooled, no parameters) or "simple" (learned).
       sort_weight: [H, 2D, N] SimpleSortNet weight, required for ``sort_net="simple"``.
+      query_groups: how many groups of query buckets are computed apart (the same
+        values; a CPU speed knob, ``default_query_groups``): "train" or "eval", the
+        backend's default for a call that is differentiated or only evaluated, or a
+        number of groups (clipped to N). Only the n_sortcut = 0 path groups.
 
     Returns:
       [L, H, D] attention output (dtype of ``v``).
@@ -195,6 +207,11 @@ def sinkhorn_attention(
         )
     if hard and non_permutative:
         raise ValueError(f"{name}: hard=True applies to the Sinkhorn path, not to top-k")
+    if not (query_groups in QUERY_GROUPING_MODES or (
+            isinstance(query_groups, int) and not isinstance(query_groups, bool)
+            and query_groups >= 1)):
+        raise ValueError(f"{name}: query_groups must be one of {QUERY_GROUPING_MODES} or "
+                         f"an int >= 1, got {query_groups!r}")
     use_noise = noise and not non_permutative
     if use_noise and key is None:
         raise ValueError(
@@ -268,21 +285,27 @@ def sinkhorn_attention(
             v_sorted = k_sorted  # the library bug: sorted keys fill the sorted-value slot
         # Rows u*k..u*k+k-1 of the sorted buckets are the picks of query bucket u.
         picks = perm.shape[1] // n
-        groups = query_groups(h, n, t, (picks + 1) * t, d)
+        if isinstance(query_groups, str):
+            groups = default_query_groups(h, n, t, (picks + 1) * t, d,
+                                          training=query_groups == "train")
+        else:
+            groups = min(query_groups, n)
         out = _in_query_groups(
             functools.partial(_bucket_attention, dtype=dtype), n, groups,
             [(q_scaled, 1), (k_sorted, picks), (v_sorted, picks), (kb, 1), (vb, 1)])
     return jnp.moveaxis(out, 0, 2).reshape(length, h, d)
 
 
-def query_groups(heads: int, buckets: int, per_bucket: int, keys: int, dim: int,
-                 backend: str | None = None) -> int:
+def default_query_groups(heads: int, buckets: int, per_bucket: int, keys: int, dim: int,
+                         backend: str | None = None, *, training: bool = True) -> int:
     """How many groups of query buckets ``sinkhorn_attention`` computes apart on
     ``backend`` (default: ``jax.default_backend()``), for H heads, N buckets of T
-    queries, S keys per bucket and head dim D (see ``QUERY_GROUPS``)."""
+    queries, S keys per bucket and head dim D, in a differentiated (``training``) or
+    forward-only call (see ``QUERY_GROUPS``)."""
     groups = min(QUERY_GROUPS.get(backend or jax.default_backend(), 1), buckets)
     flops = 2 * heads * buckets * per_bucket * keys * dim
-    if flops < QUERY_GROUPS_MIN_FLOPS or groups < cpu_groups.MIN_PARALLEL_GROUPS:
+    min_flops = QUERY_GROUPS_MIN_FLOPS if training else EVAL_QUERY_GROUPS_MIN_FLOPS
+    if flops < min_flops or groups < cpu_groups.MIN_PARALLEL_GROUPS:
         return 1  # too little work, or too few groups to run concurrently
     return groups
 
