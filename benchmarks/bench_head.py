@@ -79,9 +79,16 @@ def _inputs(preset: str, batch: int):
 
 
 def _compile(fn, *args, donate=()):
+    """Returns (jitted fn, its compiled executable for these args, compile seconds).
+
+    The runs call the jitted function, as a training loop does: its C++ dispatch path
+    costs less per call than the ``Compiled`` object's (cpu-tiny's train step 9.3
+    against 10.1 ms, session 14), and the executable compiled here is the one it
+    finds in JAX's compilation cache, so nothing compiles twice."""
+    jitted = jax.jit(fn, donate_argnums=donate)
     start = time.perf_counter()
-    compiled = jax.jit(fn, donate_argnums=donate).lower(*args).compile()
-    return compiled, time.perf_counter() - start
+    compiled = jitted.lower(*args).compile()
+    return jitted, compiled, time.perf_counter() - start
 
 
 def build_jax(preset: str, cubes_np, gt_np, forward_only: bool, matmul_dtype="float32"):
@@ -109,30 +116,32 @@ def build_jax(preset: str, cubes_np, gt_np, forward_only: bool, matmul_dtype="fl
                               mutable=["batch_stats"])
         return pose_l1_loss(joints_of(vol), gt, vis, valid), upd["batch_stats"]
 
-    def train_step(params, stats, opt_state, cubes, gt, key):
+    def train_step(params, stats, opt_state, cubes, gt, key, step):
+        # The step's key is folded in inside the step, as vtp_jax.training.loop does.
         (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-            params, stats, cubes, gt, key)
+            params, stats, cubes, gt, jax.random.fold_in(key, step))
         updates, opt_state = tx.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), stats, opt_state, loss
 
     info = {"params": count_params(params)}
-    fwd, info["compile_forward_s"] = _compile(forward, params, stats, cubes)
-    info["flops_forward"], info["xla_peak_mb_forward"] = _flops(fwd), _peak_mb(fwd)
+    fwd, compiled, info["compile_forward_s"] = _compile(forward, params, stats, cubes)
+    info["flops_forward"], info["xla_peak_mb_forward"] = _flops(compiled), _peak_mb(compiled)
     fwd_fn = lambda: jax.block_until_ready(fwd(params, stats, cubes))  # noqa: E731
     info["first_forward_s"] = _timing.time_once(fwd_fn)
     train_fn = None
     if not forward_only:
         opt_state = tx.init(params)
         key = jax.random.key(1)
-        step, info["compile_train_s"] = _compile(train_step, params, stats, opt_state, cubes,
-                                                 gt, key, donate=(0, 1, 2))
-        info["flops_train"], info["xla_peak_mb_train"] = _flops(step), _peak_mb(step)
+        step, compiled, info["compile_train_s"] = _compile(
+            train_step, params, stats, opt_state, cubes, gt, key, np.int32(0),
+            donate=(0, 1, 2))
+        info["flops_train"], info["xla_peak_mb_train"] = _flops(compiled), _peak_mb(compiled)
         # The state is carried (and donated) from step to step, as in a training loop.
         state = [jax.tree.map(jnp.copy, (params, stats, opt_state)), 0]
 
         def train_fn():
             state[1] += 1
-            out = step(*state[0], cubes, gt, jax.random.fold_in(key, state[1]))
+            out = step(*state[0], cubes, gt, key, np.int32(state[1]))
             state[0] = jax.block_until_ready(out[:3])
 
         info["first_train_s"] = _timing.time_once(train_fn)

@@ -77,9 +77,11 @@ def _jax_frame(preset, heatmaps_np, cameras, runs, warmup):
     variables = with_fft_spectra(net, variables, heatmaps, cameras, train=False)
     info["fft_spectra_cached"] = FFT_SPECTRA in variables
 
+    # Timed through the jitted function, as a frame loop calls it (its C++ dispatch);
+    # the executable compiled here is the one it finds in JAX's compilation cache.
+    frame = jax.jit(lambda v, hm, cams: net.apply(v, hm, cams, train=False))
     start = time.perf_counter()
-    frame = jax.jit(lambda v, hm, cams: net.apply(v, hm, cams, train=False)).lower(
-        variables, heatmaps, cameras).compile()
+    frame.lower(variables, heatmaps, cameras).compile()
     info["compile_frame_s"] = time.perf_counter() - start
     frame_fn = lambda: jax.block_until_ready(frame(variables, heatmaps, cameras))  # noqa: E731
     info["first_frame_s"] = _timing.time_once(frame_fn)
