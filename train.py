@@ -23,12 +23,13 @@ def main(argv):
     del argv
     import jax
 
-    from vtp_jax import host_memory
+    from vtp_jax import cpu_threefry, host_memory
     from vtp_jax.training import parallel
     from vtp_jax.training.experiment import ConfigError, train_and_evaluate
 
     parallel.maybe_initialize_distributed()  # multi-host runs: before any other JAX call
     host_memory.keep_freed_host_memory()  # XLA's per-step buffers: no page faults anew
+    cpu_threefry.unroll_cpu_threefry()  # dropout / Gumbel draws: same bits, one pass
     if not FLAGS["verbosity"].present:  # orbax logs every save at INFO
         logging.set_verbosity(logging.WARNING)
 

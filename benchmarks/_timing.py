@@ -272,18 +272,26 @@ def conv_paths() -> dict:
 
 
 def add_run_setting_flags(parser) -> None:
-    """The flags every benchmark shares: conv3d's dispatch (``add_conv_path_flags``) and
-    the host-memory policy (``add_host_memory_flag``)."""
+    """The flags every benchmark shares: conv3d's dispatch (``add_conv_path_flags``), the
+    host-memory policy (``add_host_memory_flag``) and ``--rolled-threefry`` (JAX's own
+    CPU lowering of the PRNG hash instead of ``vtp_jax.cpu_threefry``'s)."""
     add_conv_path_flags(parser)
     add_host_memory_flag(parser)
+    parser.add_argument("--rolled-threefry", action="store_true",
+                        help="JAX's rolled CPU lowering of threefry2x32, not "
+                             "vtp_jax.cpu_threefry's unrolled one (the same bits)")
 
 
 def apply_run_setting_flags(args) -> dict:
     """Applies ``add_run_setting_flags``'s flags; returns what is in force, for the JSON of
-    a run: ``{"conv_paths": ..., "kept_heap": ...}``."""
+    a run: ``{"conv_paths": ..., "kept_heap": ..., "unrolled_threefry": ...}``."""
+    from vtp_jax import cpu_threefry
+
     apply_conv_path_flags(args)
     kept_heap = apply_host_memory_flag(args)
-    return {"conv_paths": conv_paths(), "kept_heap": kept_heap}
+    unrolled = False if args.rolled_threefry else cpu_threefry.unroll_cpu_threefry()
+    print(f"threefry on the CPU: {'unrolled (vtp_jax.cpu_threefry)' if unrolled else 'rolled'}")
+    return {"conv_paths": conv_paths(), "kept_heap": kept_heap, "unrolled_threefry": unrolled}
 
 
 def load_average() -> str:

@@ -175,6 +175,7 @@ def test_bench_head_reports_its_rounds(tmp_path):
     assert "| dropped |" in run.stdout and "dropped: rounds discarded" in run.stdout
     report = json.loads(out.read_text())
     assert report["max_foreign_share"] == _cpu_load.MAX_FOREIGN_SHARE
+    assert report["unrolled_threefry"] is True  # vtp_jax.cpu_threefry, as train.py runs
     (result,) = report["results"]
     rounds = result["forward_rounds"]
     assert rounds["rounds"] == 2 + rounds["discarded_rounds"]
