@@ -121,9 +121,12 @@ def _jax_frame(preset, heatmaps_np, cameras, runs, warmup):
         "aggregate_cubes": lambda: block(agg_cubes(heatmaps, cameras, centers)),
         "heads": lambda: block(heads(head_vars, cubes, centers)),
     }
-    stages = {name: _timing.median(_timing.time_runs(fn, runs=runs, warmup=max(warmup, 1)))
-              for name, fn in stage_fns.items()}
-    info["stages_s"] = stages
+    # Alternated like the frames, so that rounds other processes disturbed are dropped
+    # too: timed one after the other, a slow spell of the host once put the stages' sum
+    # at twice the frame's time.
+    measured = _timing.alternate(stage_fns, runs=runs, warmup=max(warmup, 1))
+    stages = {name: _timing.median(t) for name, t in measured.times.items()}
+    info["stages_s"], info["stage_rounds"] = stages, measured.summary()
     total = sum(stages.values())
     info["stage_shares"] = {name: t / total for name, t in stages.items()}
     return info, frame_fn
