@@ -6,6 +6,8 @@ import fcntl
 import json
 import os
 import pathlib
+import subprocess
+import sys
 
 import jax
 import pytest
@@ -33,6 +35,21 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_CACHE_DIR))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parent.parent
+
+
+def run_python(code: str, env: dict[str, str | None] | None = None, timeout: int = 120):
+    """``code`` in a fresh CPU-only Python (warnings shown), for checks of process-wide
+    settings; ``env`` sets (or, with None, unsets) variables. The finished process; a
+    non-zero exit raises."""
+    child = dict(os.environ, JAX_PLATFORMS="cpu")
+    for name, value in (env or {}).items():
+        if value is None:
+            child.pop(name, None)
+        else:
+            child[name] = value
+    return subprocess.run([sys.executable, "-W", "always", "-c", code], cwd=REPO_ROOT,
+                          env=child, capture_output=True, text=True, timeout=timeout,
+                          check=True)
 
 
 def data_dir_path() -> pathlib.Path:

@@ -4,15 +4,12 @@ without a loop, and its switch and fallback leave JAX's own lowering in place.
 The lowering is registered for the whole process, so those checks run in subprocesses."""
 
 import json
-import os
-import subprocess
-import sys
 
 import pytest
 
 from vtp_jax import cpu_threefry
 
-from conftest import REPO_ROOT
+from conftest import run_python
 
 
 # Draws with JAX's CPU lowering, then with the unrolled one (new jitted functions, so
@@ -50,12 +47,8 @@ print(json.dumps(dict(
 
 
 def _probe(apply: bool, env_switch: str | None = None) -> dict:
-    env = dict(os.environ, JAX_PLATFORMS="cpu")
-    env.pop(cpu_threefry.ENV_SWITCH, None)
-    if env_switch is not None:
-        env[cpu_threefry.ENV_SWITCH] = env_switch
-    done = subprocess.run([sys.executable, "-c", _PROBE.format(apply=apply)], cwd=REPO_ROOT,
-                          env=env, capture_output=True, text=True, timeout=300, check=True)
+    done = run_python(_PROBE.format(apply=apply), {cpu_threefry.ENV_SWITCH: env_switch},
+                      timeout=300)
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 

@@ -5,14 +5,12 @@ buffer is not page-faulted anew on every run), its switch, and its no-op fallbac
 The policy checks run in subprocesses: it changes the whole process's allocator."""
 
 import platform
-import subprocess
-import sys
 
 import pytest
 
 from vtp_jax import host_memory
 
-from conftest import REPO_ROOT
+from conftest import run_python
 
 
 # Prints the resident-set growth (MiB) that survives freeing a 64 MiB numpy block, and
@@ -39,16 +37,7 @@ glibc_linux = pytest.mark.skipif(
 def _run_probe(code: str, env_switch: str | None = None, timeout: int = 120):
     """``code`` in a fresh CPU-only Python (warnings shown), with the policy's switch unset
     or set to ``env_switch``; the finished process."""
-    import os
-
-    env = dict(os.environ)
-    env.pop(host_memory.ENV_SWITCH, None)
-    if env_switch is not None:
-        env[host_memory.ENV_SWITCH] = env_switch
-    env["JAX_PLATFORMS"] = "cpu"
-    return subprocess.run([sys.executable, "-W", "always", "-c", code], cwd=REPO_ROOT,
-                          env=env, capture_output=True, text=True, timeout=timeout,
-                          check=True)
+    return run_python(code, {host_memory.ENV_SWITCH: env_switch}, timeout)
 
 
 def _probe(apply: bool, env_switch: str | None = None) -> tuple[str, int]:

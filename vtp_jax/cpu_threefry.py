@@ -17,8 +17,9 @@ JAX internals (``jax._src``): where they are missing it changes nothing and warn
 Functions already lowered keep the lowering they had.
 """
 
-import os
 import warnings
+
+from vtp_jax.host_memory import switched_off
 
 ENV_SWITCH = "VTP_UNROLL_THREEFRY"
 
@@ -40,7 +41,7 @@ def unroll_cpu_threefry() -> bool:
       off (``VTP_UNROLL_THREEFRY=0``) or when JAX's internals have moved (with a
       ``RuntimeWarning``).
     """
-    if os.environ.get(ENV_SWITCH, "1").strip().lower() in ("0", "false", "no", "off"):
+    if switched_off(ENV_SWITCH):
         return False
     try:
         register_lowering, primitive, unrolled = _internals()

@@ -48,6 +48,13 @@ MMAP_THRESHOLD_BYTES = 2 ** 31 - 1
 TRIM_THRESHOLD_BYTES = 2 ** 31 - 1
 
 ENV_SWITCH = "VTP_KEEP_FREED_MEMORY"
+_OFF_VALUES = ("0", "false", "no", "off")
+
+
+def switched_off(env_var: str) -> bool:
+    """True when the environment variable ``env_var`` turns a process-wide CPU policy
+    off (0, false, no or off; unset means on): this one's and ``vtp_jax.cpu_threefry``'s."""
+    return os.environ.get(env_var, "1").strip().lower() in _OFF_VALUES
 
 
 def keep_freed_host_memory() -> bool:
@@ -58,7 +65,7 @@ def keep_freed_host_memory() -> bool:
       True if the policy is now in force; False when it is switched off
       (``VTP_KEEP_FREED_MEMORY=0``), off Linux/glibc, or refused by ``mallopt``.
     """
-    if os.environ.get(ENV_SWITCH, "1").strip().lower() in ("0", "false", "no", "off"):
+    if switched_off(ENV_SWITCH):
         return False
     if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
         return False
