@@ -15,6 +15,13 @@ from collections.abc import Callable, Mapping, Sequence
 import _cpu_load
 
 MATMUL_N = 4096  # float32 N x N x N matmul used as this CPU's reachable peak FLOP/s
+# ``settle``: a window in which this process used at most QUIET_SHARE of one CPU is quiet;
+# wait at most SETTLE_MAX_S (PyTorch's OpenMP workers spin about 8 ms after a call). The
+# window outlasts a scheduler tick (4 ms at HZ=250): Linux may charge other threads' CPU
+# time tick by tick, so a shorter window can look quiet while a worker spins.
+SETTLE_WINDOW_S = 0.005
+SETTLE_QUIET_SHARE = 0.2
+SETTLE_MAX_S = 0.1
 
 
 def median(values: Sequence[float]) -> float:
@@ -51,6 +58,32 @@ def time_once(fn: Callable[[], object]) -> float:
     return time.perf_counter() - start
 
 
+def settle(*, window_s: float = SETTLE_WINDOW_S, quiet_share: float = SETTLE_QUIET_SHARE,
+           max_s: float = SETTLE_MAX_S, cpu_time: Callable[[], float] = time.process_time,
+           clock: Callable[[], float] = time.perf_counter,
+           sleep: Callable[[float], None] = time.sleep) -> float:
+    """Waits until this process's threads stop using the CPU; returns the seconds waited.
+
+    Why: after a call returns, PyTorch's OpenMP workers spin-wait for their next task
+    (about 8 ms of CPU after a cpu-small forward, on the 2-core AMD host of session 15),
+    and in a run-by-run alternation the call timed next, JAX's, shared the cores with
+    them: JAX's cpu-small forward ran 1.3-1.9x slower after a PyTorch call than alone
+    (benchmarks/RESULTS.md, session 15). JAX's workers sleep at once. A framework run
+    alone never pays for the other's idle threads, so each timed call starts on a quiet
+    process.
+
+    Sleeps in ``window_s`` steps until one in which the process (all its threads:
+    ``time.process_time``) used at most ``quiet_share`` of a CPU, or ``max_s`` passed.
+    """
+    start = clock()
+    while clock() - start < max_s:
+        cpu_before, window_start = cpu_time(), clock()
+        sleep(window_s)
+        if cpu_time() - cpu_before <= quiet_share * (clock() - window_start):
+            break
+    return clock() - start
+
+
 def time_runs(fn: Callable[[], object], *, runs: int, warmup: int) -> list[float]:
     """``warmup`` untimed calls, then the times of ``runs`` calls."""
     for _ in range(warmup):
@@ -64,6 +97,8 @@ class Alternation:
 
     Attributes:
       times: {name: [runs] seconds}; entry i of every list comes from kept round i.
+      settle_s: {name: [runs] seconds ``settle`` waited before each timed call} (empty
+        lists when alternating without it).
       rounds: rounds run (kept + discarded).
       foreign_share: for each kept round, the share of the CPUs' time that other
         processes took during its block of rounds; NaN where /proc could not be read.
@@ -72,6 +107,7 @@ class Alternation:
     """
 
     times: dict[str, list[float]]
+    settle_s: dict[str, list[float]]
     rounds: int
     foreign_share: list[float]
     clean: bool
@@ -84,7 +120,9 @@ class Alternation:
     def summary(self) -> dict:
         """The JSON fields of a run (everything but ``times``)."""
         return {"rounds": self.rounds, "discarded_rounds": self.discarded,
-                "foreign_cpu_share": self.foreign_share, "clean": self.clean}
+                "foreign_cpu_share": self.foreign_share, "clean": self.clean,
+                "median_settle_ms": {name: 1e3 * median(waits)
+                                     for name, waits in self.settle_s.items() if waits}}
 
 
 def alternate(fns: Mapping[str, Callable[[], object]], *, runs: int, warmup: int,
@@ -92,7 +130,8 @@ def alternate(fns: Mapping[str, Callable[[], object]], *, runs: int, warmup: int
               max_foreign_share: float = _cpu_load.MAX_FOREIGN_SHARE,
               min_block_s: float = _cpu_load.MIN_BLOCK_S,
               counters: Callable[[], _cpu_load.CpuCounters | None] = _cpu_load.read_counters,
-              cpus: int | None = None) -> Alternation:
+              cpus: int | None = None,
+              settle_fn: Callable[[], float] | None = settle) -> Alternation:
     """Times several callables run by run (a, b, a, b, ...) so load drifts hit all alike,
     and drops the rounds during which other processes used the CPU.
 
@@ -112,6 +151,8 @@ def alternate(fns: Mapping[str, Callable[[], object]], *, runs: int, warmup: int
       counters: reads the CPU counters (tests pass a fake); None from it turns
         discarding off.
       cpus: CPUs the counters cover (default ``os.cpu_count()``).
+      settle_fn: called untimed before every timed call, to let the previous call's
+        threads go idle (``settle``); None times the calls back to back.
 
     Returns:
       An ``Alternation``.
@@ -128,7 +169,11 @@ def alternate(fns: Mapping[str, Callable[[], object]], *, runs: int, warmup: int
         block, before, start = [], counters(), time.perf_counter()
         while not block or (time.perf_counter() - start < min_block_s
                             and len(kept) + len(block) < runs and rounds < max_rounds):
-            block.append({name: time_once(fn) for name, fn in fns.items()})
+            round_times = {}
+            for name, fn in fns.items():
+                waited = settle_fn() if settle_fn is not None else None
+                round_times[name] = (time_once(fn), waited)
+            block.append(round_times)
             rounds += 1
         wall, after = time.perf_counter() - start, counters()
         if before is None or after is None:
@@ -141,7 +186,10 @@ def alternate(fns: Mapping[str, Callable[[], object]], *, runs: int, warmup: int
     if not clean:
         kept += sorted(dropped, key=lambda r: r[1])[:runs - len(kept)]
     return Alternation(
-        times={name: [t[name] for t, _ in kept] for name in fns}, rounds=rounds,
+        times={name: [t[name][0] for t, _ in kept] for name in fns},
+        settle_s={name: [t[name][1] for t, _ in kept if t[name][1] is not None]
+                  for name in fns},
+        rounds=rounds,
         foreign_share=[f for _, f in kept], clean=clean)
 
 
@@ -280,18 +328,29 @@ def add_run_setting_flags(parser) -> None:
     parser.add_argument("--rolled-threefry", action="store_true",
                         help="JAX's rolled CPU lowering of threefry2x32, not "
                              "vtp_jax.cpu_threefry's unrolled one (the same bits)")
+    parser.add_argument("--no-settle", action="store_true",
+                        help="alternate the timed calls back to back, without waiting for "
+                             "the previous call's threads to go idle (_timing.settle)")
 
 
 def apply_run_setting_flags(args) -> dict:
     """Applies ``add_run_setting_flags``'s flags; returns what is in force, for the JSON of
-    a run: ``{"conv_paths": ..., "kept_heap": ..., "unrolled_threefry": ...}``."""
+    a run: ``{"conv_paths": ..., "kept_heap": ..., "unrolled_threefry": ...,
+    "settled_alternation": ...}``; ``settle_fn(args)`` gives ``alternate``'s argument."""
     from vtp_jax import cpu_threefry
 
     apply_conv_path_flags(args)
     kept_heap = apply_host_memory_flag(args)
     unrolled = False if args.rolled_threefry else cpu_threefry.unroll_cpu_threefry()
     print(f"threefry on the CPU: {'unrolled (vtp_jax.cpu_threefry)' if unrolled else 'rolled'}")
-    return {"conv_paths": conv_paths(), "kept_heap": kept_heap, "unrolled_threefry": unrolled}
+    print(f"alternation: {'back to back' if args.no_settle else 'settled (_timing.settle)'}")
+    return {"conv_paths": conv_paths(), "kept_heap": kept_heap, "unrolled_threefry": unrolled,
+            "settled_alternation": not args.no_settle}
+
+
+def settle_fn(args) -> Callable[[], float] | None:
+    """``alternate``'s ``settle_fn`` under ``--no-settle`` (None) or without (``settle``)."""
+    return None if args.no_settle else settle
 
 
 def load_average() -> str:

@@ -11,7 +11,8 @@ proposals): ``forward`` = eval-mode head + soft-argmax (beta 100); ``train`` = f
 weighted L1 loss + backward + Adam (lr 1e-4) with batch statistics, dropout and Gumbel
 noise. Times are the median of ``--runs`` (>= 5 for a report) runs after ``--warmup``;
 with ``--framework both`` the two frameworks alternate run by run and ``speedup`` is the
-median of the per-run ratios torch / jax. Also reported: JAX compile time (lower +
+median of the per-run ratios torch / jax. Each timed run starts once the previous one's
+threads have gone idle (``_timing.settle``; ``--no-settle`` times them back to back). Also reported: JAX compile time (lower +
 compile) and XLA's compiled memory analysis (arguments + outputs + temporaries -
 aliases), torch's first-call time, the process RSS, parameter counts (they must agree:
 the script fails otherwise), FLOPs from XLA's cost analysis of the JAX programs (used
@@ -207,7 +208,8 @@ def bench_preset(preset, args, peaks):
     phases = ["forward"] if args.forward_only else ["forward", "train"]
     for phase in phases:
         fns = {fw: built[fw][1 if phase == "forward" else 2] for fw in frameworks}
-        measured = _timing.alternate(fns, runs=args.runs, warmup=args.warmup)
+        measured = _timing.alternate(fns, runs=args.runs, warmup=args.warmup,
+                                     settle_fn=_timing.settle_fn(args))
         times = measured.times
         result[f"{phase}_rounds"] = measured.summary()
         flops = built["jax"][0].get(f"flops_{phase}") if "jax" in built else None

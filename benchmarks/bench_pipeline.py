@@ -16,7 +16,9 @@ before the timed frames (``vtp_jax.models.fft_spectra``), as in a frame loop wit
 weights. PyTorch (``--framework both|torch``): the reference
 structure of ``torch_reference.TorchFramePipeline``, eager, 2 threads, proposals one at a
 time; stage shares from timers inside it. With both, the frameworks alternate run by
-run and ``speedup`` is the median per-run ratio of frame times torch / jax.
+run, each timed run once the previous one's threads have gone idle (``_timing.settle``;
+``--no-settle`` times them back to back), and ``speedup`` is the median per-run ratio of
+frame times torch / jax.
 """
 
 import argparse
@@ -61,7 +63,7 @@ STAGES = ("aggregate_cpn", "cpn", "nms", "aggregate_cubes", "heads")
 TARGET_SPEEDUP = 2.0  # issue 7: whole frame >= 2x the reference frames/s
 
 
-def _jax_frame(preset, heatmaps_np, cameras, runs, warmup):
+def _jax_frame(preset, heatmaps_np, cameras, runs, warmup, settle_fn):
     """Builds the jitted frame and stage functions; returns (info, frame_fn, stage_fns)."""
     capture = VoxelGrid(CAPTURE["center_mm"], CAPTURE["size_mm"], CAPTURE["shape"])
     head = vtp_head_preset(preset, NUM_JOINTS)
@@ -124,7 +126,8 @@ def _jax_frame(preset, heatmaps_np, cameras, runs, warmup):
     # Alternated like the frames, so that rounds other processes disturbed are dropped
     # too: timed one after the other, a slow spell of the host once put the stages' sum
     # at twice the frame's time.
-    measured = _timing.alternate(stage_fns, runs=runs, warmup=max(warmup, 1))
+    measured = _timing.alternate(stage_fns, runs=runs, warmup=max(warmup, 1),
+                                 settle_fn=settle_fn)
     stages = {name: _timing.median(t) for name, t in measured.times.items()}
     info["stages_s"], info["stage_rounds"] = stages, measured.summary()
     total = sum(stages.values())
@@ -164,7 +167,7 @@ def bench_preset(preset, args, heatmaps, cameras):
     torch_stages = None
     if "jax" in frameworks:
         result["jax"], fns["jax"] = _jax_frame(preset, heatmaps, cameras, args.runs,
-                                               args.warmup)
+                                               args.warmup, _timing.settle_fn(args))
     if "torch" in frameworks:
         result["torch"], fns["torch"], torch_stages = _torch_frame(preset, heatmaps, cameras)
     if len(frameworks) == 2 and result["jax"]["params"] != result["torch"]["params"]:
@@ -175,7 +178,8 @@ def bench_preset(preset, args, heatmaps, cameras):
             fn()
     if torch_stages is not None:
         torch_stages.clear()  # only the timed runs below count
-    measured = _timing.alternate(fns, runs=args.runs, warmup=0)
+    measured = _timing.alternate(fns, runs=args.runs, warmup=0,
+                                 settle_fn=_timing.settle_fn(args))
     times = measured.times
     result["rounds"] = measured.summary()
     for fw in frameworks:

@@ -176,8 +176,10 @@ def test_bench_head_reports_its_rounds(tmp_path):
     report = json.loads(out.read_text())
     assert report["max_foreign_share"] == _cpu_load.MAX_FOREIGN_SHARE
     assert report["unrolled_threefry"] is True  # vtp_jax.cpu_threefry, as train.py runs
+    assert report["settled_alternation"] is True  # _timing.settle before each timed call
     (result,) = report["results"]
     rounds = result["forward_rounds"]
+    assert set(rounds["median_settle_ms"]) == {"jax", "torch"}
     assert rounds["rounds"] == 2 + rounds["discarded_rounds"]
     assert len(rounds["foreign_cpu_share"]) == len(result["forward_speedup_runs"]) == 2
     assert len(result["jax"]["forward_runs_s"]) == len(result["torch"]["forward_runs_s"]) == 2

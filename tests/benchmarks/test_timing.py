@@ -29,3 +29,57 @@ def test_pair_ratios_and_median():
     assert _timing.median([2.0, 2.0, 4.0]) == np.median([2.0, 2.0, 4.0])
     with pytest.raises(ValueError, match="equal run counts, got 2 and 1"):
         _timing.pair_ratios([1.0, 2.0], [1.0])
+
+
+class _FakeProcess:
+    """A clock and CPU counter: sleeping ``s`` advances the clock by ``s`` and the CPU time
+    by the next entry of ``cpu_per_window`` (0 once they run out)."""
+
+    def __init__(self, cpu_per_window):
+        self.now, self.cpu, self.cpu_per_window = 0.0, 0.0, list(cpu_per_window)
+
+    def sleep(self, s):
+        self.now += s
+        self.cpu += self.cpu_per_window.pop(0) if self.cpu_per_window else 0.0
+
+
+def _settle(proc, **kwargs):
+    return _timing.settle(cpu_time=lambda: proc.cpu, clock=lambda: proc.now,
+                          sleep=proc.sleep, **kwargs)
+
+
+def test_settle_waits_through_a_spinning_worker_for_one_quiet_window():
+    # Another thread charged a 4 ms tick in each of the first three 5 ms windows.
+    proc = _FakeProcess([0.004, 0.004, 0.004, 0.0001])
+    assert _settle(proc, window_s=0.005, quiet_share=0.2) == pytest.approx(0.020)
+    assert proc.cpu_per_window == []
+
+
+def test_settle_returns_after_one_window_on_a_quiet_process():
+    proc = _FakeProcess([0.0002])
+    assert _settle(proc, window_s=0.005, quiet_share=0.2) == pytest.approx(0.005)
+
+
+def test_settle_gives_up_after_max_s():
+    proc = _FakeProcess([0.005] * 100)  # a thread that never stops
+    assert _settle(proc, window_s=0.005, max_s=0.03) == pytest.approx(0.03)
+
+
+def test_alternate_settles_before_every_timed_call_and_reports_the_waits():
+    log = []
+
+    def settle_fn():
+        log.append("settle")
+        return 0.002
+
+    fns = {"a": lambda: log.append("a"), "b": lambda: log.append("b")}
+    measured = _timing.alternate(fns, runs=2, warmup=1, counters=lambda: None,
+                                 settle_fn=settle_fn)
+    # The warm-up round is not settled; each timed call is.
+    assert log == ["a", "b"] + ["settle", "a", "settle", "b"] * 2
+    assert measured.settle_s == {"a": [0.002, 0.002], "b": [0.002, 0.002]}
+    assert measured.summary()["median_settle_ms"] == {"a": 2.0, "b": 2.0}
+    unsettled = _timing.alternate(fns, runs=2, warmup=0, counters=lambda: None,
+                                  settle_fn=None)
+    assert unsettled.settle_s == {"a": [], "b": []}
+    assert unsettled.summary()["median_settle_ms"] == {}
