@@ -319,15 +319,18 @@ def conv_paths() -> dict:
             "fft_min_taps": conv3d.FFT_MIN_TAPS}
 
 
-def add_run_setting_flags(parser) -> None:
+def add_run_setting_flags(parser, *, alternates: bool = True) -> None:
     """The flags every benchmark shares: conv3d's dispatch (``add_conv_path_flags``), the
     host-memory policy (``add_host_memory_flag``) and ``--rolled-threefry`` (JAX's own
-    CPU lowering of the PRNG hash instead of ``vtp_jax.cpu_threefry``'s)."""
+    CPU lowering of the PRNG hash instead of ``vtp_jax.cpu_threefry``'s); with
+    ``alternates`` (benchmarks timed through ``alternate``) also ``--no-settle``."""
     add_conv_path_flags(parser)
     add_host_memory_flag(parser)
     parser.add_argument("--rolled-threefry", action="store_true",
                         help="JAX's rolled CPU lowering of threefry2x32, not "
                              "vtp_jax.cpu_threefry's unrolled one (the same bits)")
+    if not alternates:
+        return
     parser.add_argument("--no-settle", action="store_true",
                         help="alternate the timed calls back to back, without waiting for "
                              "the previous call's threads to go idle (_timing.settle)")
@@ -335,17 +338,21 @@ def add_run_setting_flags(parser) -> None:
 
 def apply_run_setting_flags(args) -> dict:
     """Applies ``add_run_setting_flags``'s flags; returns what is in force, for the JSON of
-    a run: ``{"conv_paths": ..., "kept_heap": ..., "unrolled_threefry": ...,
-    "settled_alternation": ...}``; ``settle_fn(args)`` gives ``alternate``'s argument."""
+    a run: ``{"conv_paths": ..., "kept_heap": ..., "unrolled_threefry": ...}``, and
+    ``"settled_alternation"`` where the parser has ``--no-settle``; ``settle_fn(args)``
+    gives ``alternate``'s argument."""
     from vtp_jax import cpu_threefry
 
     apply_conv_path_flags(args)
     kept_heap = apply_host_memory_flag(args)
     unrolled = False if args.rolled_threefry else cpu_threefry.unroll_cpu_threefry()
     print(f"threefry on the CPU: {'unrolled (vtp_jax.cpu_threefry)' if unrolled else 'rolled'}")
-    print(f"alternation: {'back to back' if args.no_settle else 'settled (_timing.settle)'}")
-    return {"conv_paths": conv_paths(), "kept_heap": kept_heap, "unrolled_threefry": unrolled,
-            "settled_alternation": not args.no_settle}
+    settings = {"conv_paths": conv_paths(), "kept_heap": kept_heap,
+                "unrolled_threefry": unrolled}
+    if hasattr(args, "no_settle"):
+        print(f"alternation: {'back to back' if args.no_settle else 'settled (_timing.settle)'}")
+        settings["settled_alternation"] = not args.no_settle
+    return settings
 
 
 def settle_fn(args) -> Callable[[], float] | None:

@@ -106,7 +106,7 @@ def main(argv=None):
     parser.add_argument("--torch", action="store_true", help="also time torch.nn.Conv3d")
     parser.add_argument("--runs", type=int, default=7)
     parser.add_argument("--json", type=pathlib.Path)
-    _timing.add_run_setting_flags(parser)
+    _timing.add_run_setting_flags(parser, alternates=False)  # time_runs, one path at a time
     args = parser.parse_args(argv)
     settings = _timing.apply_run_setting_flags(args)
     columns = list(JAX_PATHS) + (["torch"] if args.torch else [])

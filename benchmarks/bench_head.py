@@ -12,12 +12,13 @@ weighted L1 loss + backward + Adam (lr 1e-4) with batch statistics, dropout and 
 noise. Times are the median of ``--runs`` (>= 5 for a report) runs after ``--warmup``;
 with ``--framework both`` the two frameworks alternate run by run and ``speedup`` is the
 median of the per-run ratios torch / jax. Each timed run starts once the previous one's
-threads have gone idle (``_timing.settle``; ``--no-settle`` times them back to back). Also reported: JAX compile time (lower +
-compile) and XLA's compiled memory analysis (arguments + outputs + temporaries -
-aliases), torch's first-call time, the process RSS, parameter counts (they must agree:
-the script fails otherwise), FLOPs from XLA's cost analysis of the JAX programs (used
-for both frameworks: same computation) and achieved FLOP/s as a fraction of a float32
-4096^2 matmul measured in the same run in each framework. torch uses 2 threads.
+threads have gone idle (``_timing.settle``; ``--no-settle`` times them back to back).
+Also reported: JAX compile time (lower + compile) and XLA's compiled memory analysis
+(arguments + outputs + temporaries - aliases), torch's first-call time, the process
+RSS, parameter counts (they must agree: the script fails otherwise), FLOPs from XLA's
+cost analysis of the JAX programs (used for both frameworks: same computation) and
+achieved FLOP/s as a fraction of a float32 4096^2 matmul measured in the same run in
+each framework. torch uses 2 threads.
 
 The PyTorch side needs the ``bench-torch`` extra (torch 2.13.0 CPU,
 sinkhorn-transformer 0.11.4); ``--framework jax`` runs without it.

@@ -83,3 +83,16 @@ def test_alternate_settles_before_every_timed_call_and_reports_the_waits():
                                   settle_fn=None)
     assert unsettled.settle_s == {"a": [], "b": []}
     assert unsettled.summary()["median_settle_ms"] == {}
+
+
+def test_only_alternating_benchmarks_take_no_settle():
+    import argparse
+
+    alternating, single = argparse.ArgumentParser(), argparse.ArgumentParser()
+    _timing.add_run_setting_flags(alternating)
+    _timing.add_run_setting_flags(single, alternates=False)
+    args = alternating.parse_args(["--no-settle"])
+    assert _timing.settle_fn(args) is None
+    assert _timing.settle_fn(alternating.parse_args([])) is _timing.settle
+    with pytest.raises(SystemExit):
+        single.parse_args(["--no-settle"])
