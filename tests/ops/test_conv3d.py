@@ -110,7 +110,7 @@ def test_custom_backward_matches_lax_grads(getkey, kernel, c, o, padding):
     winograd = kernel == (3, 3, 3) and min(c, o) >= 16 and padding == "SAME"
     with mock.patch.object(conv3d_ops, "WINOGRAD_MIN_VOXELS", 9 * 8 * 7):
         assert conv3d_ops._use_winograd(x, w, pads, None) == winograd
-    assert not conv3d_ops._use_winograd(x, w, pads, None)  # 9x8x7 < 16^3 voxels
+    assert not conv3d_ops._use_winograd(x, w, pads, None)  # 9x8x7 < WINOGRAD_MIN_VOXELS
     for got, ref, name in zip(ours, want, ("output", "d_lhs", "d_rhs")):
         scale = float(jnp.max(jnp.abs(ref)))
         np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-4,
@@ -181,6 +181,29 @@ def test_matmul_conv_grads_vmap_and_switch(getkey):
                                atol=1e-3)
     with pytest.raises(ValueError, match="must have C = 3"):
         conv3d_matmuls(x, jnp.ones((3, 3, 3, 4, 4)))
+
+
+@pytest.mark.parametrize("spatial,c,winograd_expected", [
+    ((20, 20, 5), 128, True),  # the V2V's lowest level at 80x80x20
+    ((20, 20, 6), 16, True),  # the CPU-scale CPN's middle level at 40x40x12
+    ((8, 8, 8), 32, False),  # cpu-tiny's head cube: the transforms cost more there
+])
+def test_winograd_voxel_floor(getkey, spatial, c, winograd_expected):
+    """Which volumes are big enough for Winograd (``WINOGRAD_MIN_VOXELS``), and the
+    Winograd result equals lax's on the smallest one that takes it."""
+    from vtp_jax.ops import winograd
+
+    x = jax.random.normal(getkey(), (1, *spatial, c))
+    w = jax.random.normal(getkey(), (3, 3, 3, c, 32)) * 0.1
+    pads = conv3d_ops._pads(x, w, "SAME")
+    assert conv3d_ops._use_winograd(x, w, pads, None) == winograd_expected
+    with mock.patch.object(winograd, "conv3x3", wraps=winograd.conv3x3) as spy:
+        got = jax.jit(lambda a, b: conv_general_dilated(a, b, (1, 1, 1), "SAME",
+                                                        dimension_numbers=DN))(x, w)
+    assert spy.called == winograd_expected
+    want = _reference(x, w, "SAME")
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4,
+                               atol=5e-5 * float(jnp.max(jnp.abs(want))))
 
 
 @pytest.mark.parametrize("c,winograd_expected", [(128, True), (96, False)])

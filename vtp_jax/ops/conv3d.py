@@ -96,9 +96,12 @@ OUTPUT_PRODUCTS_MIN_RATIO = 3
 WINOGRAD_MIN_CHANNELS = 16
 # ... and at least this many voxels per volume: on small cubes the transforms' many
 # small kernels cost more than the products save (cpu-tiny head, 8^3: forward 3.9 ->
-# 6.1 ms, train step 12.4 -> 17.2 ms with Winograd; cpu-small, 16^3: 67.7 -> 62.8 and
-# 240 -> 221 ms).
-WINOGRAD_MIN_VOXELS = 16 ** 3
+# 6.1 ms, train step 12.4 -> 17.2 ms with Winograd in session 9, train 0.92x in session
+# 16; cpu-small, 16^3: 67.7 -> 62.8 and 240 -> 221 ms). 2000, not 16^3, takes in the V2V's
+# lowest level at 80x80x20 (20x20x5, 64 -> 128 and 128 -> 128): CPN forward 1.04x, its
+# gradient 1.065x; and the CPU-scale CPN's middle level (20x20x6 at 40x40x12, 16 -> 32
+# and 32 -> 32): its gradient 1.14-1.15x (session 16, in-process A/Bs).
+WINOGRAD_MIN_VOXELS = 2000
 # Per axis, Winograd tiles of 4 outputs (F(4, 3)) where tiling that axis in 4s pads it to
 # at most this many times its tiling in 2s, else tiles of 2 (F(2, 3)); 0 keeps F(2) on
 # every axis (round-off ~5e-7 of the largest output, against ~3e-5 with F(4) on all
