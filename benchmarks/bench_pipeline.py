@@ -7,8 +7,11 @@ Usage:
 One frame = aggregation of the 5 Shelf views' heatmaps [5, 17, 152, 200] (input 800x608)
 onto the CPN grid (80x80x20 over 8x8x2 m), the CPN V2V (default widths), 3x3x3 NMS +
 top-10, aggregation of 10 proposal cubes (2 m, the head preset's cube shape) and the
-heads + soft-argmax. All 10 slots are processed (the worst case; the heatmaps are random
-and the weights untrained, so the proposal scores mean nothing).
+heads + soft-argmax. By default all 10 proposals count as valid (the worst case; the
+heatmaps are random and the weights untrained, so the proposal scores mean nothing).
+``--valid N`` times a frame with N valid proposals instead (a Shelf frame holds up to
+4 people): the JAX threshold is set between this frame's N-th and (N+1)-th scores, and
+both frameworks run the head for those N only, as the reference does at inference.
 
 JAX: ``vtp_jax.models.detector.VTPNet`` jitted in eval mode (``frame``), and each stage
 jitted on its own to give its share; the CPN's FFT kernel spectrum is computed once
@@ -58,18 +61,34 @@ CAPTURE = dict(center_mm=(450.0, -320.0, 800.0), size_mm=(8000.0, 8000.0, 2000.0
                shape=(80, 80, 20))
 CUBE_SIZE_MM = (2000.0, 2000.0, 2000.0)
 MAX_PROPOSALS = 10
-THRESHOLD = 0.1
 STAGES = ("aggregate_cpn", "cpn", "nms", "aggregate_cubes", "heads")
 TARGET_SPEEDUP = 2.0  # issue 7: whole frame >= 2x the reference frames/s
 
 
-def _jax_frame(preset, heatmaps_np, cameras, runs, warmup, settle_fn):
+def valid_threshold(scores, valid: int) -> float:
+    """A proposal threshold under which exactly the ``valid`` best of ``scores``
+    (descending) are valid: -inf for all, else midway between the valid-th score and the
+    next."""
+    scores = np.asarray(scores, np.float64)
+    if not 0 <= valid <= len(scores):
+        raise SystemExit(f"bench_pipeline: --valid must be in [0, {len(scores)}], got {valid}")
+    if valid == len(scores):
+        return float("-inf")
+    if valid == 0:
+        return float(scores[0]) + 1.0
+    if not scores[valid - 1] > scores[valid]:
+        raise SystemExit(f"bench_pipeline: scores {valid} and {valid + 1} tie "
+                         f"({scores[valid]}); no threshold keeps exactly {valid} valid")
+    return float(0.5 * (scores[valid - 1] + scores[valid]))
+
+
+def _jax_frame(preset, heatmaps_np, cameras, runs, warmup, settle_fn, valid):
     """Builds the jitted frame and stage functions; returns (info, frame_fn, stage_fns)."""
     capture = VoxelGrid(CAPTURE["center_mm"], CAPTURE["size_mm"], CAPTURE["shape"])
     head = vtp_head_preset(preset, NUM_JOINTS)
     cube = VoxelGrid(CAPTURE["center_mm"], CUBE_SIZE_MM, tuple(head.cube_shape))
     net = VTPNet(head=head, capture_grid=capture, cube_grid=cube, input_wh=INPUT_WH,
-                 max_proposals=MAX_PROPOSALS, threshold=THRESHOLD)
+                 max_proposals=MAX_PROPOSALS, threshold=float("-inf"))
     heatmaps = jnp.asarray(heatmaps_np)
     variables = jax.jit(lambda k: net.init(k, heatmaps, cameras, train=False))(
         jax.random.key(0))
@@ -78,6 +97,11 @@ def _jax_frame(preset, heatmaps_np, cameras, runs, warmup, settle_fn):
     # once, not per frame (vtp_jax.models.fft_spectra).
     variables = with_fft_spectra(net, variables, heatmaps, cameras, train=False)
     info["fft_spectra_cached"] = FFT_SPECTRA in variables
+    scores = jax.jit(lambda v: net.apply(v, heatmaps, cameras, train=False)["scores"])(
+        variables)
+    threshold = valid_threshold(scores, valid)
+    net = net.clone(threshold=threshold)
+    info["threshold"], info["valid_proposals"] = threshold, valid
 
     # Timed through the jitted function, as a frame loop calls it (its C++ dispatch);
     # the executable compiled here is the one it finds in JAX's compilation cache.
@@ -87,6 +111,10 @@ def _jax_frame(preset, heatmaps_np, cameras, runs, warmup, settle_fn):
     info["compile_frame_s"] = time.perf_counter() - start
     frame_fn = lambda: jax.block_until_ready(frame(variables, heatmaps, cameras))  # noqa: E731
     info["first_frame_s"] = _timing.time_once(frame_fn)
+    got = int(frame_fn()["valid"].sum())
+    if got != valid:
+        raise SystemExit(f"bench_pipeline: the JAX frame has {got} valid proposals at "
+                         f"threshold {threshold}, expected {valid}")
 
     # Stages, each jitted on its own, fed with the previous stage's real outputs.
     v2v = V2VNet(1)
@@ -99,13 +127,13 @@ def _jax_frame(preset, heatmaps_np, cameras, runs, warmup, settle_fn):
     agg_cpn = jax.jit(lambda hm, cams: aggregate_views(hm, cams, capture, input_wh=INPUT_WH,
                                                        channels_last=True))
     cpn = jax.jit(lambda v, vol: v2v.apply(v, vol[None], train=False)[0, ..., 0])
-    nms = jax.jit(lambda root: nms_topk(root, capture, k=MAX_PROPOSALS, threshold=THRESHOLD))
+    nms = jax.jit(lambda root: nms_topk(root, capture, k=MAX_PROPOSALS, threshold=threshold))
     agg_cubes = jax.jit(lambda hm, cams, centers: jax.vmap(
         lambda c: aggregate_views(hm, cams, cube, input_wh=INPUT_WH, center_mm=c,
                                   channels_last=True))(centers))
 
     def heads_fn(v, cubes, centers):  # cubes [K, X, Y, Z, J]
-        vol = head.apply(v, cubes, jnp.ones(MAX_PROPOSALS, bool),
+        vol = head.apply(v, cubes, jnp.arange(MAX_PROPOSALS) < valid,
                          train=False)  # [K, X, Y, Z, J]
         return jax.vmap(lambda x, c: soft_argmax(x.transpose(3, 0, 1, 2), cube, center_mm=c))(
             vol, centers)  # [K, J, 3]
@@ -135,7 +163,7 @@ def _jax_frame(preset, heatmaps_np, cameras, runs, warmup, settle_fn):
     return info, frame_fn
 
 
-def _torch_frame(preset, heatmaps_np, cameras):
+def _torch_frame(preset, heatmaps_np, cameras, valid):
     import torch
 
     import torch_reference as tr
@@ -146,7 +174,8 @@ def _torch_frame(preset, heatmaps_np, cameras):
         head, tr.cameras_to_torch(cameras), num_joints=NUM_JOINTS,
         capture_center=CAPTURE["center_mm"], capture_size=CAPTURE["size_mm"],
         capture_shape=CAPTURE["shape"], cube_shape=VTP_HEAD_PRESETS[preset]["cube_shape"],
-        cube_size=CUBE_SIZE_MM, input_wh=INPUT_WH, max_proposals=MAX_PROPOSALS).eval()
+        cube_size=CUBE_SIZE_MM, input_wh=INPUT_WH, max_proposals=MAX_PROPOSALS,
+        valid_slots=valid).eval()
     heatmaps = torch.from_numpy(heatmaps_np)
     stage_times = {}
 
@@ -162,14 +191,17 @@ def _torch_frame(preset, heatmaps_np, cameras):
 
 def bench_preset(preset, args, heatmaps, cameras):
     frameworks = ["jax", "torch"] if args.framework == "both" else [args.framework]
-    result = {"preset": preset, "cube_shape": VTP_HEAD_PRESETS[preset]["cube_shape"]}
+    result = {"preset": preset, "cube_shape": VTP_HEAD_PRESETS[preset]["cube_shape"],
+              "valid_proposals": args.valid}
     fns = {}
     torch_stages = None
     if "jax" in frameworks:
         result["jax"], fns["jax"] = _jax_frame(preset, heatmaps, cameras, args.runs,
-                                               args.warmup, _timing.settle_fn(args))
+                                               args.warmup, _timing.settle_fn(args),
+                                               args.valid)
     if "torch" in frameworks:
-        result["torch"], fns["torch"], torch_stages = _torch_frame(preset, heatmaps, cameras)
+        result["torch"], fns["torch"], torch_stages = _torch_frame(preset, heatmaps, cameras,
+                                                                   args.valid)
     if len(frameworks) == 2 and result["jax"]["params"] != result["torch"]["params"]:
         raise SystemExit(f"bench_pipeline: parameter counts differ for {preset}: jax "
                          f"{result['jax']['params']} vs torch {result['torch']['params']}")
@@ -204,6 +236,8 @@ def main():
     parser.add_argument("--big", action="store_true", help="also the `paper` preset")
     parser.add_argument("--framework", choices=("jax", "torch", "both"), default="both")
     parser.add_argument("--runs", type=int, default=5)
+    parser.add_argument("--valid", type=int, default=MAX_PROPOSALS,
+                        help="valid proposals of the frame (default all: the worst case)")
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--torch-threads", type=int, default=2)
     _timing.add_run_setting_flags(parser)
@@ -223,7 +257,8 @@ def main():
 
     rows = []
     for r in results:
-        row = {"preset": r["preset"], "speedup": r.get("speedup"), "target": TARGET_SPEEDUP,
+        row = {"preset": r["preset"], "valid": r["valid_proposals"],
+               "speedup": r.get("speedup"), "target": TARGET_SPEEDUP,
                "pairs IQR": _timing.format_range(r.get("speedup_runs", [])),
                "dropped": _timing.dropped_cell(r.get("rounds"))}
         for fw in ("jax", "torch"):
@@ -234,7 +269,7 @@ def main():
                     row[f"{fw} {stage} %"] = 100 * share
         row["jax compile s"] = r.get("jax", {}).get("compile_frame_s")
         rows.append(row)
-    columns = ["preset", "jax frame ms", "jax fps", "torch frame ms", "torch fps", "speedup",
+    columns = ["preset", "valid", "jax frame ms", "jax fps", "torch frame ms", "torch fps", "speedup",
                "pairs IQR", "dropped", "target", "jax compile s"]
     _timing.print_table(rows, columns)
     share_cols = ["preset"] + [f"{fw} {s} %" for fw in ("jax", "torch") for s in STAGES]

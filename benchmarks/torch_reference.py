@@ -247,15 +247,17 @@ def nms_topk(root_volume: torch.Tensor, k: int = 10):
 class TorchFramePipeline(nn.Module):
     """One frame, reference structure: CPN on the capture grid, then K proposals one at a time.
 
-    ``forward(heatmaps [V, J, H, W]) -> (joints [K, J, 3] mm, scores [K])``. Every slot is
-    processed (a benchmark of the worst case, K proposals); ``stage_times`` accumulates
-    seconds per stage when given a dict.
+    ``forward(heatmaps [V, J, H, W]) -> (joints [K, J, 3] mm, scores [K])``. The first
+    ``valid_slots`` slots (default all K: the worst case) are processed, as the reference
+    calls the head only for the proposals above its threshold, which are the
+    top-scoring ones; the others' joints are zero. ``stage_times`` accumulates seconds
+    per stage when given a dict.
     """
 
     def __init__(self, head: nn.Module, cams, *, num_joints: int, capture_center, capture_size,
                  capture_shape, cube_shape, cube_size=(2000.0, 2000.0, 2000.0), input_wh,
                  max_proposals: int = 10, cpn_widths=(16, 32, 64, 128), beta: float = 100.0,
-                 align_corners: bool = True):
+                 align_corners: bool = True, valid_slots: int | None = None):
         super().__init__()
         self.head, self.cams = head, cams
         self.cpn = TorchV2V(num_joints, 1, cpn_widths)
@@ -263,6 +265,10 @@ class TorchFramePipeline(nn.Module):
         self.capture_points = grid_coordinates(capture_center, capture_size, capture_shape)
         self.cube_offsets = grid_coordinates((0.0, 0.0, 0.0), cube_size, cube_shape)
         self.input_wh, self.k, self.beta = tuple(input_wh), max_proposals, beta
+        self.valid_slots = max_proposals if valid_slots is None else valid_slots
+        if not 0 <= self.valid_slots <= max_proposals:
+            raise ValueError(f"TorchFramePipeline (benchmarks/torch_reference.py): "
+                             f"valid_slots must be in [0, {max_proposals}], got {valid_slots}")
         self.align_corners = align_corners
 
     def forward(self, heatmaps: torch.Tensor, stage_times: dict | None = None):
@@ -283,13 +289,13 @@ class TorchFramePipeline(nn.Module):
         scores, index = nms_topk(root, self.k)
         centers = self.capture_points[index]  # [K, 3]
         t = tick("nms", t)
-        joints = []
-        for n in range(self.k):  # the reference: one proposal (slot) per call
+        joints = [torch.zeros(heatmaps.shape[1], 3)] * self.k
+        for n in range(self.valid_slots):  # the reference: one valid proposal per call
             points = self.cube_offsets + centers[n]
             cube = aggregate_views(heatmaps, self.cams, points, self.cube_shape,
                                    input_wh=self.input_wh, align_corners=self.align_corners)
             t = tick("aggregate_cubes", t)
             volumes = self.head(cube[None])  # [1, J, X, Y, Z]
-            joints.append(soft_argmax(volumes, points[None], self.beta)[0])
+            joints[n] = soft_argmax(volumes, points[None], self.beta)[0]
             t = tick("heads", t)
         return torch.stack(joints), scores

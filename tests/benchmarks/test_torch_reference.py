@@ -195,3 +195,35 @@ def test_jax_head_matches_torch_head_without_noise(monkeypatch):
                          train=False)
     assert float(np.abs(want).max()) > 0.1
     np.testing.assert_allclose(np.asarray(got), want, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("valid_slots", [3, 0])
+def test_frame_pipeline_runs_the_valid_slots_only(data_file, valid_slots):
+    """The reference frame calls the head for the first ``valid_slots`` proposals (the
+    ones above its threshold) and leaves the other slots' joints at zero."""
+    from vtp_jax.data.calibration import load_calibration
+    from vtp_jax.geometry.cameras import stack_cameras
+
+    cams = stack_cameras(list(load_calibration(data_file(
+        "calibration/calibration_shelf.json")).values()))
+    head = tr.torch_head_preset("cpu-tiny", 2)
+    calls = []
+    head.register_forward_hook(lambda *_: calls.append(1))
+    pipe = tr.TorchFramePipeline(
+        head, tr.cameras_to_torch(cams), num_joints=2, capture_center=(450.0, -320.0, 800.0),
+        capture_size=(8000.0, 8000.0, 2000.0), capture_shape=(16, 16, 8),
+        cube_shape=(8, 8, 8), input_wh=(100, 76), max_proposals=5,
+        cpn_widths=(4, 8, 8, 8), valid_slots=valid_slots).eval()
+    heatmaps = torch.from_numpy(np.random.default_rng(0).uniform(
+        size=(5, 2, 19, 25)).astype(np.float32))
+    with torch.inference_mode():
+        joints, scores = pipe(heatmaps)
+    assert len(calls) == valid_slots
+    assert joints.shape == (5, 2, 3) and scores.shape == (5,)
+    assert bool(torch.all(joints[valid_slots:] == 0))
+    assert bool(torch.all(joints[:valid_slots].abs().sum(-1) > 0))
+    with pytest.raises(ValueError, match=r"valid_slots must be in \[0, 5\], got 6"):
+        tr.TorchFramePipeline(head, tr.cameras_to_torch(cams), num_joints=2,
+                              capture_center=(0.0, 0.0, 0.0), capture_size=(1.0, 1.0, 1.0),
+                              capture_shape=(4, 4, 4), cube_shape=(8, 8, 8),
+                              input_wh=(100, 76), max_proposals=5, valid_slots=6)

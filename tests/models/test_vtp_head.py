@@ -179,6 +179,34 @@ def test_eval_chunks_equal_the_whole_batch_under_jit_and_vmap(tiny, eval_chunk):
     np.testing.assert_allclose(grad(cubes, head), grad(cubes, whole), rtol=1e-4, atol=1e-7)
 
 
+def test_eval_skips_chunks_without_a_valid_proposal(tiny, monkeypatch):
+    """At inference the head runs only for chunks holding a valid proposal (as the
+    reference calls it only for valid slots); the skipped ones are zero, as before."""
+    from vtp_jax.models.vtp_head import VTPHead
+
+    _, cubes, valid, variables, _, _ = tiny
+    ran = []
+    real = VTPHead._eval_volumes
+
+    def recording(mdl, c, v):
+        jax.debug.callback(lambda m: ran.append(np.asarray(m).tolist()), v)
+        return real(mdl, c, v)
+
+    monkeypatch.setattr(VTPHead, "_eval_volumes", recording)
+    head = vtp_head_preset("cpu-tiny", J, eval_chunk=1)
+    whole = vtp_head_preset("cpu-tiny", J, eval_chunk=None)
+    out = jax.jit(lambda c, m: head.apply(variables, c, m, train=False))(cubes, valid)
+    jax.effects_barrier()
+    assert ran == [[True], [True], [True]]  # slot 2 (invalid) skipped
+    np.testing.assert_allclose(out, whole.apply(variables, cubes, valid, train=False),
+                               atol=1e-6)
+    ran.clear()
+    none = jnp.zeros_like(valid)
+    np.testing.assert_array_equal(head.apply(variables, cubes, none, train=False), 0.0)
+    jax.effects_barrier()
+    assert ran == []
+
+
 def test_eval_chunk_must_be_positive(tiny):
     _, cubes, valid, variables, _, _ = tiny
     with pytest.raises(ValueError, match="eval_chunk must be None or >= 1, got 0"):

@@ -97,7 +97,9 @@ class VTPHead(nn.Module):
         and a ``scan`` over chunks of them gives the same volumes; one at a time ran
         faster on the 2-core CPU than all ten at once (released 7.9 -> 5.6 s, cpu-small
         256 -> 210 ms: a tenth of the activations stays in cache, benchmarks/RESULTS.md,
-        session 11). Training always runs the batch at once (BN statistics over it).
+        session 11). Chunks without a valid proposal are skipped (``lax.cond``; under
+        ``vmap`` both branches run). Training always runs the batch at once (BN
+        statistics over it).
     """
 
     num_joints: int
@@ -203,7 +205,15 @@ class VTPHead(nn.Module):
         return out.reshape(steps * chunk, *out.shape[2:])[:p]
 
     def _eval_step(self, carry, chunk):
-        return carry, self._volumes(*chunk, train=False)
+        # A chunk without a valid proposal is skipped: its volumes are zero anyway, and
+        # the reference calls the head only for valid proposal slots at inference, so a
+        # Shelf frame with 4 people costs 4 heads of the 10, not 10.
+        cubes, valid = chunk
+        zeros = lambda mdl, c, v: jnp.zeros((*c.shape[:-1], mdl.num_joints), c.dtype)  # noqa: E731
+        return carry, nn.cond(jnp.any(valid), VTPHead._eval_volumes, zeros, self, cubes, valid)
+
+    def _eval_volumes(self, cubes, valid):
+        return self._volumes(cubes, valid, train=False)
 
     @nn.compact
     def _volumes(self, cubes: jax.Array, valid: jax.Array, train: bool) -> jax.Array:
