@@ -97,10 +97,12 @@ def _jax_frame(preset, heatmaps_np, cameras, runs, warmup, settle_fn, valid):
     # once, not per frame (vtp_jax.models.fft_spectra).
     variables = with_fft_spectra(net, variables, heatmaps, cameras, train=False)
     info["fft_spectra_cached"] = FFT_SPECTRA in variables
-    scores = jax.jit(lambda v: net.apply(v, heatmaps, cameras, train=False)["scores"])(
-        variables)
-    threshold = valid_threshold(scores, valid)
-    net = net.clone(threshold=threshold)
+    threshold = float("-inf")
+    if valid < MAX_PROPOSALS:  # this frame's scores decide the threshold
+        scores = jax.jit(lambda v: net.apply(v, heatmaps, cameras, train=False)["scores"])(
+            variables)
+        threshold = valid_threshold(scores, valid)
+        net = net.clone(threshold=threshold)
     info["threshold"], info["valid_proposals"] = threshold, valid
 
     # Timed through the jitted function, as a frame loop calls it (its C++ dispatch);
@@ -269,8 +271,8 @@ def main():
                     row[f"{fw} {stage} %"] = 100 * share
         row["jax compile s"] = r.get("jax", {}).get("compile_frame_s")
         rows.append(row)
-    columns = ["preset", "valid", "jax frame ms", "jax fps", "torch frame ms", "torch fps", "speedup",
-               "pairs IQR", "dropped", "target", "jax compile s"]
+    columns = ["preset", "valid", "jax frame ms", "jax fps", "torch frame ms", "torch fps",
+               "speedup", "pairs IQR", "dropped", "target", "jax compile s"]
     _timing.print_table(rows, columns)
     share_cols = ["preset"] + [f"{fw} {s} %" for fw in ("jax", "torch") for s in STAGES]
     _timing.print_table(rows, [c for c in share_cols if c == "preset" or any(c in r for r in rows)])

@@ -209,11 +209,14 @@ class VTPHead(nn.Module):
         # the reference calls the head only for valid proposal slots at inference, so a
         # Shelf frame with 4 people costs 4 heads of the 10, not 10.
         cubes, valid = chunk
-        zeros = lambda mdl, c, v: jnp.zeros((*c.shape[:-1], mdl.num_joints), c.dtype)  # noqa: E731
-        return carry, nn.cond(jnp.any(valid), VTPHead._eval_volumes, zeros, self, cubes, valid)
+        return carry, nn.cond(jnp.any(valid), VTPHead._eval_volumes, VTPHead._eval_zeros,
+                              self, cubes, valid)
 
     def _eval_volumes(self, cubes, valid):
         return self._volumes(cubes, valid, train=False)
+
+    def _eval_zeros(self, cubes, valid):
+        return jnp.zeros((*cubes.shape[:-1], self.num_joints), cubes.dtype)
 
     @nn.compact
     def _volumes(self, cubes: jax.Array, valid: jax.Array, train: bool) -> jax.Array:
