@@ -207,6 +207,17 @@ def test_eval_skips_chunks_without_a_valid_proposal(tiny, monkeypatch):
     assert ran == []
 
 
+def test_eval_intermediates_with_all_proposals_at_once(tiny):
+    """``capture_intermediates`` at eval works with ``eval_chunk=None`` (the docstring's
+    advice): the embedding's [P * X * Y * Z, E] tokens and the head's output."""
+    _, cubes, valid, variables, _, _ = tiny
+    head = vtp_head_preset("cpu-tiny", J, eval_chunk=None)
+    out, state = head.apply(variables, cubes, valid, train=False, capture_intermediates=True)
+    (embedded,) = state["intermediates"]["embedding"]["__call__"]
+    assert embedded.shape == (cubes.shape[0] * 8 ** 3, head.embed_dim)
+    np.testing.assert_array_equal(state["intermediates"]["__call__"][0], out)
+
+
 def test_eval_chunk_must_be_positive(tiny):
     _, cubes, valid, variables, _, _ = tiny
     with pytest.raises(ValueError, match="eval_chunk must be None or >= 1, got 0"):

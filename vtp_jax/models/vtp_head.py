@@ -99,7 +99,9 @@ class VTPHead(nn.Module):
         256 -> 210 ms: a tenth of the activations stays in cache, benchmarks/RESULTS.md,
         session 11). Chunks without a valid proposal are skipped (``lax.cond``; under
         ``vmap`` both branches run). Training always runs the batch at once (BN
-        statistics over it).
+        statistics over it). To inspect activations at eval
+        (``apply(..., capture_intermediates=True)``) use ``eval_chunk=None``: flax's
+        scan cannot carry them out.
     """
 
     num_joints: int
