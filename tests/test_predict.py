@@ -384,3 +384,31 @@ def test_predict_fn_computes_the_fft_spectra_once_per_set_of_weights(checkpoint)
     np.testing.assert_allclose(moved["root_volume"], plain["root_volume"], rtol=1e-4,
                                atol=1e-5 * scale)
     np.testing.assert_allclose(moved["joints_mm"], plain["joints_mm"], rtol=1e-3, atol=0.05)
+
+
+def test_frames_one_after_the_other_predict_what_the_vmapped_batch_does(checkpoint,
+                                                                        monkeypatch):
+    """On the CPU a batch's frames run through ``lax.map`` (so the head can skip the
+    invalid proposals); vmapped, as on other backends, they give the same outputs, with
+    and without GT roots."""
+    config = predict.load_run_config(checkpoint)
+    variables, _ = experiment.restore_variables(config, checkpoint)
+    cameras, _ = experiment.build_cameras(config)
+    shape = experiment.example_batch(config, int(cameras.R.shape[0]))["heatmaps"].shape[1:]
+    heatmaps = np.random.default_rng(2).uniform(size=(3, *shape)).astype(np.float32)
+    roots = np.tile(np.asarray(config.space.center_mm, np.float32), (3, 2, 1))
+    roots[:, 1] += np.float32(400.0)
+    roots_valid = np.array([[True, False], [True, True], [False, False]])
+    model = experiment.build_model(config, batch_axis=False)
+    assert jax.default_backend() in experiment.SEQUENTIAL_FRAMES_BACKENDS
+    for args in ((None, None), (roots, roots_valid)):
+        mapped = experiment._predict(model, variables, cameras, heatmaps, *args)
+        with monkeypatch.context() as m:
+            m.setattr(experiment, "SEQUENTIAL_FRAMES_BACKENDS", ())
+            experiment._predict.clear_cache()  # the backend rule is read while tracing
+            vmapped = experiment._predict(model, variables, cameras, heatmaps, *args)
+        experiment._predict.clear_cache()
+        assert sorted(mapped) == sorted(vmapped)
+        for k in mapped:
+            np.testing.assert_allclose(np.asarray(mapped[k]), np.asarray(vmapped[k]),
+                                       rtol=1e-4, atol=1e-3, err_msg=k)

@@ -343,21 +343,34 @@ def make_loss_fn(model, cameras: Camera, *, cpn_schedule="summed", cpn_every_n=4
     return loss_fn
 
 
+# Backends (``jax.default_backend()``) on which a batch's frames are predicted one after
+# the other (``lax.map``) instead of vmapped: the head then really skips the proposals
+# below the threshold (a vmapped ``cond`` runs both branches, ``VTPHead.eval_chunk``),
+# and each frame's activations stay small. Demo model, 4 synthetic frames with 1-5 of
+# 10 proposals valid, 2-core AMD EPYC Zen 4: 150 -> 100 ms, 1.49x (1.41-1.55;
+# benchmarks/RESULTS.md, session 16). Elsewhere the frames stay vmapped (unmeasured).
+SEQUENTIAL_FRAMES_BACKENDS = ("cpu",)
+
+
 @functools.partial(jax.jit, static_argnums=0)
 def _predict(model, variables, cameras: Camera, heatmaps, roots, valid):
-    def one(h, r, v):
+    def one(frame):
+        h, r, v = frame
         out = model.apply(variables, h, cameras, train=False, gt_roots_mm=r, gt_valid=v)
         out.pop("joint_volumes")
         return out
 
-    return jax.vmap(one)(heatmaps, roots, valid)
+    if jax.default_backend() in SEQUENTIAL_FRAMES_BACKENDS:
+        return jax.lax.map(one, (heatmaps, roots, valid))
+    return jax.vmap(one)((heatmaps, roots, valid))
 
 
 def make_predict_fn(model, cameras: Camera):
     """``predict(variables, heatmaps [B, V, J, H, W], roots=None, valid=None) -> outputs``.
 
     Evaluation is deterministic: no dropout, and no Gumbel noise unless the head was
-    built with ``stochastic_eval=True`` (the released library's behaviour).
+    built with ``stochastic_eval=True`` (the released library's behaviour). On the CPU
+    the frames of a batch run one after the other (``SEQUENTIAL_FRAMES_BACKENDS``).
 
     The cameras are an argument of one module-level jitted function whose static
     argument is the model (Flax modules compare by their fields), not constants of a
