@@ -103,7 +103,9 @@ def _jax_frame(preset, heatmaps_np, cameras, runs, warmup, settle_fn, valid):
             variables)
         threshold = valid_threshold(scores, valid)
         net = net.clone(threshold=threshold)
-    info["threshold"], info["valid_proposals"] = threshold, valid
+    # None: every proposal valid (-inf, which strict JSON cannot hold).
+    info["threshold"] = threshold if np.isfinite(threshold) else None
+    info["valid_proposals"] = valid
 
     # Timed through the jitted function, as a frame loop calls it (its C++ dispatch);
     # the executable compiled here is the one it finds in JAX's compilation cache.
