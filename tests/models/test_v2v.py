@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxpr_counts import count_primitive
 from vtp_jax.models.layers import count_params
 from vtp_jax.models.prn import PoseRegressionNet
 from vtp_jax.models.v2v import V2VNet
@@ -33,6 +34,28 @@ def test_v2v_shapes_and_bad_input(getkey):
     assert out[0].shape == (2, 8, 4, 12, 2)
     with pytest.raises(ValueError, match="divisible by 4"):
         net.init(getkey(), jnp.zeros((1, 8, 6, 8, 3)), train=False)
+
+
+def test_v2v_point_groups_reach_its_convs_and_change_no_value(getkey, monkeypatch):
+    """``point_groups`` reaches every 3x3x3 conv (here all on Winograd's path, every level
+    one x-group): more products, the same volumes."""
+    from vtp_jax.ops import conv3d
+
+    monkeypatch.setattr(conv3d, "WINOGRAD_MIN_CHANNELS", 1)
+    monkeypatch.setattr(conv3d, "WINOGRAD_MIN_VOXELS", 1)
+    x = jax.random.uniform(getkey(), (1, 8, 8, 8, 3))
+    nets = {g: V2VNet(2, widths=TINY, front_kernel=3, point_groups=g) for g in (1, 9)}
+    variables = nets[1].init(getkey(), x, train=False)
+
+    def dots(net):
+        return count_primitive(lambda v: net.apply(v, x, train=False), "dot_general",
+                               variables)
+
+    assert V2VNet(2).point_groups == 16
+    assert dots(nets[9]) > dots(nets[1])
+    np.testing.assert_allclose(np.asarray(nets[9].apply(variables, x, train=False)),
+                               np.asarray(nets[1].apply(variables, x, train=False)),
+                               rtol=1e-6, atol=1e-7)
 
 
 def test_prn_masked_and_one_at_a_time(getkey):

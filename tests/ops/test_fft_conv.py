@@ -12,6 +12,7 @@ import pytest
 from jax import lax
 from jax.test_util import check_grads
 
+from jaxpr_counts import count_primitive
 from vtp_jax.ops import conv3d, fft_conv
 
 
@@ -155,6 +156,34 @@ def test_cached_spectrum_gives_the_same_values_and_exact_grads(getkey):
         np.testing.assert_allclose(np.asarray(cached(*args)),
                                    np.asarray(_reference(*args, pads)), rtol=1e-10, atol=1e-10)
         check_grads(jax.jit(cached), args, order=2, modes=("fwd", "rev"))
+
+
+def _ffts(fn, *args) -> int:
+    return count_primitive(fn, "fft", *args)
+
+
+def test_cached_spectrum_runs_in_channel_groups(getkey):
+    """With a cached spectrum (inference) the FFTs and channel sums run in groups of
+    input and output channels (``INPUT_GROUPS`` / ``OUTPUT_GROUPS``, at most C and O):
+    uneven groups give the ungrouped values; without a spectrum (training) the
+    correlation stays whole, and so do the cached path's tangents."""
+    pads = ((3, 3), (2, 3), (3, 2))
+    x = jax.random.normal(getkey(), (2, 9, 8, 7, 5))
+    w = jax.random.normal(getkey(), (7, 6, 6, 5, 7))
+    spectrum = fft_conv.kernel_spectrum(x.shape, w, pads)
+    whole = fft_conv._conv3d_fft(x, w, pads, spectrum)
+    for groups in ((2, 3), (5, 7), (9, 16)):
+        got = fft_conv._grouped_fft(x, w, pads, spectrum, input_groups=groups[0],
+                                    output_groups=groups[1])
+        np.testing.assert_allclose(np.asarray(got), np.asarray(whole), rtol=1e-5,
+                                   atol=1e-6 * float(jnp.max(jnp.abs(whole))))
+    cached = lambda a, b: fft_conv.conv3d_fft(a, b, pads, spectrum=spectrum)  # noqa: E731
+    # min(9, 5) input rffts and min(16, 7) output irffts.
+    assert (fft_conv.INPUT_GROUPS, fft_conv.OUTPUT_GROUPS) == (9, 16)
+    assert _ffts(cached, x, w) == 5 + 7
+    assert _ffts(lambda a, b: fft_conv.conv3d_fft(a, b, pads), x, w) == 2
+    primal_and_tangent = lambda a, b: jax.jvp(cached, (a, b), (a, b))  # noqa: E731
+    assert _ffts(primal_and_tangent, x, w) == 5 + 7 + 2 + 2
 
 
 def test_a_spectrum_of_other_shapes_is_refused(getkey):

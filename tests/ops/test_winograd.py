@@ -1,7 +1,7 @@
 """Winograd F(m x m x m, 3x3x3) (m = 2, 4, and mixed per axis) equals
 lax.conv_general_dilated ('SAME', 3x3x3): values and both gradients on odd and even
-volumes, whole-batch, slab by slab and in x-groups, under jit and vmap, and check_grads to
-second order in float64."""
+volumes, whole-batch, slab by slab, in x-groups and in point groups, under jit and vmap,
+and check_grads to second order in float64."""
 
 import jax
 import jax.numpy as jnp
@@ -10,6 +10,7 @@ import pytest
 from jax import lax
 from jax.test_util import check_grads
 
+from jaxpr_counts import count_primitive
 from vtp_jax.ops import winograd
 
 
@@ -46,8 +47,12 @@ def _force_x_groups(monkeypatch):
     monkeypatch.setattr(winograd.cpu_groups, "MIN_PARALLEL_GROUPS", 2)
 
 
+# Point groups for the "point-groups" plan: uneven groups of the 64 or 216 points.
+POINT_GROUPS = 10
+
+
 @pytest.mark.parametrize("tiles", [2, 4, (4, 2, 4)])
-@pytest.mark.parametrize("plan", ["whole", "slabs", "x-groups"])
+@pytest.mark.parametrize("plan", ["whole", "slabs", "x-groups", "point-groups"])
 # (2, 6, 5, 4), 9 -> 2: a thin output, whose kernel gradient is computed transposed.
 @pytest.mark.parametrize("shape,c,o", [((1, 4, 4, 4), 2, 3), ((2, 5, 3, 7), 3, 2),
                                        ((1, 1, 1, 1), 2, 2), ((3, 9, 6, 5), 4, 6),
@@ -57,6 +62,7 @@ def test_values_and_grads_match_lax(getkey, monkeypatch, tiles, plan, shape, c, 
         monkeypatch.setattr(winograd, "SLAB_BYTES", 1)
     elif plan == "x-groups":
         _force_x_groups(monkeypatch)
+    groups = POINT_GROUPS if plan == "point-groups" else 1
     x = jax.random.normal(getkey(), shape + (c,))
     w = jax.random.normal(getkey(), (3, 3, 3, c, o))
     cot = jax.random.normal(getkey(), shape + (o,))
@@ -65,7 +71,7 @@ def test_values_and_grads_match_lax(getkey, monkeypatch, tiles, plan, shape, c, 
         out, pullback = jax.vjp(conv, x, w)
         return (out, *pullback(cot))
 
-    got = jax.jit(lambda: vjp(lambda a, b: winograd.conv3x3(a, b, tiles)))()
+    got = jax.jit(lambda: vjp(lambda a, b: winograd.conv3x3(a, b, tiles, groups)))()
     want = vjp(_reference)
     for a, b, name in zip(got, want, ("output", "d_lhs", "d_rhs")):
         scale = float(jnp.max(jnp.abs(b)))
@@ -125,14 +131,37 @@ def test_x_groups_where_they_can_run_concurrently():
     assert len(groups((1, 36, 28, 28, 32), (4, 4, 4))) == 9
 
 
+def _dots(fn, *args) -> int:
+    return count_primitive(fn, "dot_general", *args)
+
+
+def test_point_groups_split_the_products_only_where_nothing_else_does(monkeypatch):
+    x, w = jnp.ones((1, 8, 8, 4, 2)), jnp.ones((3, 3, 3, 2, 3))
+    conv = lambda groups: lambda a, b: winograd.conv3x3(a, b, 4, groups)  # noqa: E731
+    assert _dots(conv(1), x, w) == 1
+    assert _dots(conv(POINT_GROUPS), x, w) == POINT_GROUPS  # 216 points in 10 groups
+    assert _dots(conv(8), x, w) == 1  # 8 groups would run one after the other
+    # Forward and gradient: the input's gradient is a conv in point groups too, the
+    # kernel's one product.
+    grad = lambda a, b: jax.grad(lambda a, b: conv(POINT_GROUPS)(a, b).sum(),  # noqa: E731
+                                 argnums=(0, 1))(a, b)
+    assert _dots(grad, x, w) == 2 * POINT_GROUPS + 1
+    # Where x-groups or slabs split the work already, the products stay whole.
+    _force_x_groups(monkeypatch)
+    assert _dots(conv(POINT_GROUPS), x, w) == 2
+    monkeypatch.setattr(winograd, "SLAB_BYTES", 1)
+    assert _dots(conv(POINT_GROUPS), jnp.ones((2, 8, 8, 4, 2)), w) == 1
+
+
 @pytest.mark.parametrize("tiles", [2, (4, 2, 4)])
-@pytest.mark.parametrize("plan", ["whole", "x-groups"])
+@pytest.mark.parametrize("plan", ["whole", "x-groups", "point-groups"])
 def test_jit_vmap_and_float64_grads(getkey, monkeypatch, tiles, plan):
     if plan == "x-groups":
         _force_x_groups(monkeypatch)
+    groups = POINT_GROUPS if plan == "point-groups" else 1
     x = jax.random.normal(getkey(), (2, 1, 4, 3, 5, 2))
     w = jax.random.normal(getkey(), (3, 3, 3, 2, 3))
-    conv = lambda a, b: winograd.conv3x3(a, b, tiles)  # noqa: E731
+    conv = lambda a, b: winograd.conv3x3(a, b, tiles, groups)  # noqa: E731
     batched = jax.jit(jax.vmap(conv, in_axes=(0, None)))(x, w)
     for i in range(2):
         want = _reference(x[i], w)

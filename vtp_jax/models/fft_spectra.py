@@ -33,12 +33,14 @@ FFT_SPECTRA = "fft_spectra"
 
 class SpectrumCachingConv(nn.Module):
     """The ``conv_general_dilated`` of ``flax.linen.Conv`` (as its
-    ``conv_general_dilated_cls``): ``conv3d_ops.conv_general_dilated_in(matmul_dtype)``,
-    with the FFT path's kernel spectrum read from, or written to, ``"fft_spectra"``.
+    ``conv_general_dilated_cls``): ``conv3d_ops.conv_general_dilated_in(matmul_dtype,
+    point_groups)``, with the FFT path's kernel spectrum read from, or written to,
+    ``"fft_spectra"``.
 
     It holds no parameters, so the parameter tree is that of a plain ``nn.Conv``."""
 
     matmul_dtype: str = "float32"
+    point_groups: int = 1
 
     @nn.compact
     def __call__(self, lhs, rhs, window_strides, padding, lhs_dilation=None,
@@ -51,7 +53,7 @@ class SpectrumCachingConv(nn.Module):
         cached = self.has_variable(FFT_SPECTRA, "spectrum")
         storing = self.is_mutable_collection(FFT_SPECTRA) and not self.is_initializing()
         if pads is None or not (cached or storing):
-            return conv3d_ops.conv_general_dilated_in(self.matmul_dtype)(
+            return conv3d_ops.conv_general_dilated_in(self.matmul_dtype, self.point_groups)(
                 *args, precision, preferred_element_type)
         if cached:
             spectrum = self.get_variable(FFT_SPECTRA, "spectrum")
@@ -62,10 +64,11 @@ class SpectrumCachingConv(nn.Module):
 
 
 @functools.cache
-def conv_cls(matmul_dtype: str):
-    """``SpectrumCachingConv`` bound to ``matmul_dtype`` (one object per dtype, so equal
-    ``nn.Conv`` modules compare equal)."""
-    return functools.partial(SpectrumCachingConv, matmul_dtype=matmul_dtype)
+def conv_cls(matmul_dtype: str, point_groups: int = 1):
+    """``SpectrumCachingConv`` bound to ``matmul_dtype`` and ``point_groups`` (one object
+    per pair, so equal ``nn.Conv`` modules compare equal)."""
+    return functools.partial(SpectrumCachingConv, matmul_dtype=matmul_dtype,
+                             point_groups=point_groups)
 
 
 def with_fft_spectra(model: nn.Module, variables, *args, **kwargs):

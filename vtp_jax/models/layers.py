@@ -121,13 +121,15 @@ def torch_bias_init(fan_in: int) -> Initializer:
 
 
 def conv3d(features: int, kernel_size: int, in_features: int, *, init: str,
-           name: str | None = None, matmul_dtype: str = "float32") -> nn.Conv:
+           name: str | None = None, matmul_dtype: str = "float32",
+           point_groups: int = 1) -> nn.Conv:
     """A stride-1, 'same'-padded Conv3d with bias under one of the reference inits.
 
     ``init``: "v2v" (weights N(0, 0.001), bias 0: VoxelPose V2V) or "torch" (PyTorch
     defaults: kaiming_uniform(a=sqrt(5)) weights, U(+-1/sqrt(fan_in)) bias: VTP).
     ``matmul_dtype="bfloat16"`` runs wide convolutions as bfloat16 products
-    (``vtp_jax.ops.conv3d.conv_general_dilated_in``).
+    (``vtp_jax.ops.conv3d.conv_general_dilated_in``). ``point_groups``: see
+    ``vtp_jax.ops.winograd.conv3x3`` (> 1 only where nothing runs beside the conv).
     """
     if init == "v2v":
         kernel_init, bias_init = nn.initializers.normal(0.001), nn.initializers.zeros
@@ -142,7 +144,7 @@ def conv3d(features: int, kernel_size: int, in_features: int, *, init: str,
     # at inference (vtp_jax/models/fft_spectra.py).
     return nn.Conv(features, (kernel_size,) * 3, padding="SAME", kernel_init=kernel_init,
                    bias_init=bias_init, name=name,
-                   conv_general_dilated_cls=fft_spectra.conv_cls(matmul_dtype))
+                   conv_general_dilated_cls=fft_spectra.conv_cls(matmul_dtype, point_groups))
 
 
 class Conv3DBlock(nn.Module):
@@ -154,11 +156,12 @@ class Conv3DBlock(nn.Module):
     bn_axis_name: str | None = None
     bn_scale_init: float = 1.0
     matmul_dtype: str = "float32"  # see conv3d
+    point_groups: int = 1  # see conv3d
 
     @nn.compact
     def __call__(self, x, mask=None, *, train: bool):
         x = conv3d(self.features, self.kernel_size, x.shape[-1], init=self.weight_init,
-                   matmul_dtype=self.matmul_dtype)(x)
+                   matmul_dtype=self.matmul_dtype, point_groups=self.point_groups)(x)
         x = MaskedBatchNorm(axis_name=self.bn_axis_name, scale_init=self.bn_scale_init)(
             x, mask, train=train)
         return nn.relu(x)
@@ -171,16 +174,17 @@ class Res3DBlock(nn.Module):
     weight_init: str = "v2v"  # "v2v" or "torch", see conv3d
     bn_axis_name: str | None = None
     matmul_dtype: str = "float32"  # see conv3d
+    point_groups: int = 1  # see conv3d
 
     @nn.compact
     def __call__(self, x, mask=None, *, train: bool):
         bn = lambda: MaskedBatchNorm(axis_name=self.bn_axis_name)  # noqa: E731
         in_features = x.shape[-1]
-        res = conv3d(self.features, 3, in_features, init=self.weight_init,
-                     matmul_dtype=self.matmul_dtype)(x)
+        kw = dict(init=self.weight_init, matmul_dtype=self.matmul_dtype,
+                  point_groups=self.point_groups)
+        res = conv3d(self.features, 3, in_features, **kw)(x)
         res = nn.relu(bn()(res, mask, train=train))
-        res = conv3d(self.features, 3, self.features, init=self.weight_init,
-                     matmul_dtype=self.matmul_dtype)(res)
+        res = conv3d(self.features, 3, self.features, **kw)(res)
         res = bn()(res, mask, train=train)
         if in_features == self.features:
             skip = x

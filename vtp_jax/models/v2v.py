@@ -21,12 +21,16 @@ class V2VNet(nn.Module):
       widths: (front, level0, level1, level2) channel widths; reference (16, 32, 64, 128).
       front_kernel: kernel size of the first conv (7 in the reference).
       bn_axis_name: forwarded to every ``MaskedBatchNorm`` (pool stats over a vmap axis).
+      point_groups: forwarded to the 3x3x3 convs (``vtp_jax.ops.winograd.conv3x3``): in
+        V2V nothing runs beside a conv, so the lowest level's (too few x-tiles for
+        x-groups) splits its per-point products to use a second CPU core. 1: off.
     """
 
     out_channels: int
     widths: tuple[int, int, int, int] = (16, 32, 64, 128)
     front_kernel: int = 7
     bn_axis_name: str | None = None
+    point_groups: int = 16
 
     @nn.compact
     def __call__(self, x: jax.Array, mask: jax.Array | None = None, *,
@@ -39,7 +43,8 @@ class V2VNet(nn.Module):
             raise ValueError(f"V2VNet (vtp_jax/models/v2v.py): input must be [B, X, Y, Z, C] "
                              f"with X, Y, Z divisible by 4 (two 2x poolings), got {x.shape}")
         w0, w1, w2, w3 = self.widths
-        kw = dict(bn_axis_name=self.bn_axis_name)
+        kw = dict(bn_axis_name=self.bn_axis_name, point_groups=self.point_groups)
+        up = dict(bn_axis_name=self.bn_axis_name)  # the deconvs are einsums, not convs
         x = Conv3DBlock(w0, self.front_kernel, **kw)(x, mask, train=train)
         x = Res3DBlock(w1, **kw)(x, mask, train=train)
         skip1 = Res3DBlock(w1, **kw)(x, mask, train=train)
@@ -50,7 +55,7 @@ class V2VNet(nn.Module):
         x = Res3DBlock(w3, **kw)(x, mask, train=train)
         x = Res3DBlock(w3, **kw)(x, mask, train=train)  # mid
         x = Res3DBlock(w3, **kw)(x, mask, train=train)
-        x = Deconv3DBlock(w2, **kw)(x, mask, train=train) + skip2
+        x = Deconv3DBlock(w2, **up)(x, mask, train=train) + skip2
         x = Res3DBlock(w2, **kw)(x, mask, train=train)
-        x = Deconv3DBlock(w1, **kw)(x, mask, train=train) + skip1
+        x = Deconv3DBlock(w1, **up)(x, mask, train=train) + skip1
         return conv3d(self.out_channels, 1, w1, init="v2v", name="head")(x)

@@ -340,7 +340,7 @@ _conv.defvjp(_conv_fwd, _conv_bwd)
 def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
                          rhs_dilation=None, dimension_numbers=None, feature_group_count=1,
                          batch_group_count=1, precision=None, preferred_element_type=None,
-                         *, custom_backward: bool = True):
+                         *, custom_backward: bool = True, point_groups: int = 1):
     """``lax.conv_general_dilated`` with the NDHWC stride-1 case run as an unfolded 2D
     conv (and, with ``custom_backward``, the module doc's backward), on the backends of
     ``REWRITE_BACKENDS`` (elsewhere: ``lax.conv_general_dilated`` itself).
@@ -350,6 +350,7 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
     Args: as ``lax.conv_general_dilated``; the fast path needs lhs [B, X, Y, Z, C], rhs
       [kx, ky, kz, C, O], unit strides and dilations, one group.
       custom_backward: the hand-written VJP (reverse mode only); False keeps autodiff's.
+      point_groups: ``winograd.conv3x3``'s, for the convs that take Winograd's path.
 
     Returns:
       [B, X', Y', Z', O], identical in layout and (up to summation order) in value to
@@ -370,7 +371,8 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
             precision=precision, preferred_element_type=preferred_element_type)
     pads = _pads(lhs, rhs, padding)
     if custom_backward and _use_winograd(lhs, rhs, pads, preferred_element_type):
-        return winograd.conv3x3(lhs, rhs, winograd.tiles_for(lhs.shape, WINOGRAD_TILE4_MAX_PAD))
+        return winograd.conv3x3(lhs, rhs, winograd.tiles_for(lhs.shape, WINOGRAD_TILE4_MAX_PAD),
+                                point_groups)
     products = _use_output_products(rhs.shape)
     if custom_backward:
         fn = _output_products if products else _conv
@@ -473,12 +475,16 @@ def _takes_matmuls(lhs, rhs, window_strides, lhs_dilation, rhs_dilation, dimensi
             and min(rhs.shape[3], rhs.shape[4]) >= MATMUL_MIN_CHANNELS)
 
 
-def conv_general_dilated_in(dtype: str):
+@functools.cache
+def conv_general_dilated_in(dtype: str, point_groups: int = 1):
     """A ``conv_general_dilated`` for ``flax.linen.Conv``: ``conv_general_dilated``
     (float32) or, for "bfloat16", ``conv3d_matmuls`` on the NDHWC stride-1 case with at
-    least ``MATMUL_MIN_CHANNELS`` input and output channels (float32 otherwise)."""
+    least ``MATMUL_MIN_CHANNELS`` input and output channels (float32 otherwise), with
+    ``point_groups`` for the Winograd convs (``winograd.conv3x3``)."""
     if dtype == "float32":
-        return conv_general_dilated
+        if point_groups == 1:
+            return conv_general_dilated
+        return functools.partial(conv_general_dilated, point_groups=point_groups)
 
     def conv(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
              dimension_numbers=None, feature_group_count=1, batch_group_count=1,
@@ -489,7 +495,7 @@ def conv_general_dilated_in(dtype: str):
             return conv_general_dilated(
                 lhs, rhs, window_strides, padding, lhs_dilation, rhs_dilation,
                 dimension_numbers, feature_group_count, batch_group_count, precision,
-                preferred_element_type)
+                preferred_element_type, point_groups=point_groups)
         return conv3d_matmuls(lhs, rhs, padding, dtype=dtype)
 
     return conv

@@ -19,15 +19,20 @@ channel sum is an elementwise multiply and reduce over C (a batched complex matm
 products transpose to FFTs and products). Round-off: ~5e-7 of the largest output in
 float32. The kernel spectrum depends on the weights and the input's extent only, so
 inference may compute it once (``kernel_spectrum``) and pass it in: ~100 ms of the CPN's
-~650 ms forward (2-core AMD EPYC, session 12; ``vtp_jax.models.fft_spectra``).
+~650 ms forward (2-core AMD EPYC, session 12; ``vtp_jax.models.fft_spectra``). With a
+cached spectrum the FFTs and channel sums run in groups of channels, for a second CPU
+core (``_grouped_fft``).
 """
 
 import functools
+import operator
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+
+from vtp_jax.ops import cpu_groups
 
 
 # Prime factors an FFT length may have. 7 too: its radix is fast, and the CPN grid's 83
@@ -142,34 +147,67 @@ def conv3d_fft(lhs, rhs, pads, spectrum=None):
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
 def _cached_fft(lhs, rhs, spectrum, pads):
-    return _conv3d_fft(lhs, rhs, pads, spectrum)
+    return _grouped_fft(lhs, rhs, pads, spectrum)
 
 
 @_cached_fft.defjvp
 def _cached_fft_jvp(pads, primals, tangents):
     lhs, rhs, spectrum = primals
     d_lhs, d_rhs, _ = tangents  # the spectrum is derived data: no derivative of its own
-    out = _conv3d_fft(lhs, rhs, pads, spectrum)
+    out = _grouped_fft(lhs, rhs, pads, spectrum)
+    # The tangents take the ungrouped form: transposed, each group's slice of the
+    # spectrum would become a zero-padded copy of the whole (29 GB for the CPN's k7).
     # Bilinear in (lhs, rhs): d(lhs * rhs) = d_lhs * rhs + lhs * d_rhs.
     d_out = (_conv3d_fft(d_lhs, rhs, pads, spectrum) + _conv3d_fft(lhs, d_rhs, pads, None))
     return out, d_out
 
 
+# Groups of input and of output channels whose FFTs and channel sums run apart when a
+# cached spectrum is given (inference; ``_grouped_fft``), at most.
+INPUT_GROUPS = 9
+OUTPUT_GROUPS = 16
+
+
 def _conv3d_fft(lhs, rhs, pads, spectrum):
+    return _grouped_fft(lhs, rhs, pads, spectrum, input_groups=1, output_groups=1)
+
+
+def _grouped_fft(lhs, rhs, pads, spectrum, *, input_groups=None, output_groups=None):
+    """The correlation with the input's FFTs in ``input_groups`` groups of channels and
+    the channel sum and inverse FFT in ``output_groups`` groups of output channels
+    (default ``INPUT_GROUPS``, ``OUTPUT_GROUPS``; at most C and O).
+
+    Why: XLA's CPU runtime runs one FFT or one fused multiply-reduce on one thread, and
+    independent ones on both cores only when more than 8 are ready at once
+    (``vtp_jax.ops.cpu_groups``). As one op each, the CPN's k7 17 -> 16 conv ran 55 of
+    its ~60 ms with the second core idle (2-core AMD EPYC Zen 4); in 9 x 16 groups the
+    CPN forward ran 1.04x faster (benchmarks/RESULTS.md, session 18).
+    """
     b, *spatial, c = lhs.shape
-    ks = rhs.shape[:3]
+    o, ks = rhs.shape[-1], rhs.shape[:3]
     lengths = fft_lengths(spatial, pads)
     out_extent = tuple(n + lo + hi - k + 1 for n, (lo, hi), k in zip(spatial, pads, ks))
     # Channels first: the FFTs run over the trailing axes.
     padded = jnp.pad(lhs.transpose(0, 4, 1, 2, 3),
                      ((0, 0), (0, 0), *((0, m - n) for m, n in zip(lengths, spatial))))
-    x_hat = jnp.fft.rfftn(padded, axes=(2, 3, 4))  # [B, C, Nx, Ny, Fz]
+    inputs = _ranges(c, INPUT_GROUPS if input_groups is None else input_groups)
+    x_hats = [jnp.fft.rfftn(padded[:, a:e], axes=(2, 3, 4)) for a, e in inputs]
     if spectrum is None:
         spectrum = _kernel_spectrum(rhs, pads, lengths)
-    kernel = spectrum.astype(x_hat.dtype)  # [C, O, Nx, Ny, Fz]
-    # The channel sum as C multiply-adds of whole spectra (one fused pass; a batched
-    # [1, C] x [C, O] matmul per frequency ran several times slower).
-    y_hat = jnp.sum(x_hat[:, :, None] * kernel[None], axis=1)  # [B, O, Nx, Ny, Fz]
-    y = jnp.fft.irfftn(y_hat, s=lengths, axes=(2, 3, 4)).astype(lhs.dtype)
-    y = y[:, :, :out_extent[0], :out_extent[1], :out_extent[2]]
-    return y.transpose(0, 2, 3, 4, 1)
+    kernel = spectrum.astype(x_hats[0].dtype)  # [C, O, Nx, Ny, Fz]
+    ys = []
+    for oa, oe in _ranges(o, OUTPUT_GROUPS if output_groups is None else output_groups):
+        # The channel sum as multiply-adds of whole spectra (one fused pass per group; a
+        # batched [1, C] x [C, O] matmul per frequency ran several times slower).
+        y_hat = functools.reduce(operator.add, (
+            jnp.sum(x_hat[:, :, None] * kernel[None, a:e, oa:oe], axis=1)
+            for (a, e), x_hat in zip(inputs, x_hats)))  # [B, O', Nx, Ny, Fz]
+        y = jnp.fft.irfftn(y_hat, s=lengths, axes=(2, 3, 4)).astype(lhs.dtype)
+        ys.append(y[:, :, :out_extent[0], :out_extent[1], :out_extent[2]])
+    return jnp.concatenate(ys, axis=1).transpose(0, 2, 3, 4, 1)
+
+
+def _ranges(n: int, groups: int) -> list[tuple[int, int]]:
+    """[start, stop) of ``min(groups, n)`` near-equal consecutive ranges of n."""
+    bounds = cpu_groups.group_bounds(n, max(1, min(groups, n)))
+    return list(zip(bounds[:-1], bounds[1:]))

@@ -212,7 +212,19 @@ def x_groups(plan: _Plan) -> list[tuple[int, int]]:
     return list(zip(bounds[:-1], bounds[1:]))
 
 
-def _forward(lhs, rhs, fs):
+def _point_products(v, u, groups: int):
+    """The per-point products [points, tiles, C] x [points, C, O] -> [points, tiles, O],
+    in ``groups`` independent groups of points if that is enough groups to run
+    concurrently (``vtp_jax.ops.cpu_groups``), else as one batched dot."""
+    dims = (((2,), (1,)), ((0,), (0,)))
+    if groups < cpu_groups.MIN_PARALLEL_GROUPS:
+        return lax.dot_general(v, u, dims)
+    bounds = cpu_groups.group_bounds(v.shape[0], min(groups, v.shape[0]))
+    return jnp.concatenate([lax.dot_general(v[a:e], u[a:e], dims)
+                            for a, e in zip(bounds[:-1], bounds[1:])])
+
+
+def _forward(lhs, rhs, fs, point_groups: int):
     b, x, y, z, _ = lhs.shape
     o = rhs.shape[-1]
     plan = _plan(lhs.shape, lhs.shape[-1] + o, lhs.dtype.itemsize, fs)
@@ -220,9 +232,12 @@ def _forward(lhs, rhs, fs):
     (mx, my, mz), sizes = (f.tile for f in fs), tuple(f.size for f in fs)
     u = _kernel_transform(rhs, fs)  # [points, C, O]
 
+    # Point groups only where nothing else splits the work: one item in one x-group.
+    groups = point_groups if len(plan.starts) == 1 and len(x_groups(plan)) == 1 else 1
+
     def one(block, n, sx):
         v = _input_transform(block, fs).reshape(_points(fs), -1, lhs.shape[-1])
-        prod = lax.dot_general(v, u, (((2,), (1,)), ((0,), (0,))))  # [points, tiles, O]
+        prod = _point_products(v, u, groups)  # [points, tiles, O]
         prod = prod.reshape(*sizes, n, sx, plan.ty, plan.tz, o)
         out = _along_leading_axes(prod, [f.a_t for f in fs])  # [mx, my, mz, n, sx, ty, tz, O]
         out = out.transpose(3, 4, 0, 5, 1, 6, 2, 7)  # [n, sx, mx, ty, my, tz, mz, O]
@@ -286,8 +301,8 @@ def _transforms(tiles) -> tuple:
     return tuple(TRANSFORMS[t] for t in tiles)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
-def conv3x3(lhs, rhs, tiles=2):
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def conv3x3(lhs, rhs, tiles=2, point_groups=1):
     """Stride-1 3D convolution with a 3x3x3 kernel and one voxel of zero padding per
     side ('SAME'), by Winograd F(mx x my x mz, 3x3x3).
 
@@ -298,22 +313,30 @@ def conv3x3(lhs, rhs, tiles=2):
       rhs: [3, 3, 3, C, O] (DHWIO, as ``flax.linen.Conv``).
       tiles: outputs per tile, 2 or 4 (``TRANSFORMS``), for all axes or a tuple per
         (x, y, z) axis; see the module doc for the round-off of each.
+      point_groups: where the volume is one item with too few x-tiles for x-groups
+        (``x_groups``), its per-point products run in this many independent groups of
+        points (at least ``cpu_groups.MIN_PARALLEL_GROUPS``; fewer: one batched dot), so
+        that XLA's CPU runtime puts them on two cores, here and in the input gradient.
+        That pays where nothing else runs beside the conv (the CPN's V2V at 20x20x5, 128
+        channels: 10.6 -> 9.0 ms forward on the 2-core AMD EPYC Zen 4), not in the VTP
+        head, whose transformer branch keeps the second core busy (cpu-small train
+        0.95x; benchmarks/RESULTS.md, sessions 17-18). Values are the same either way.
 
     Returns:
       [B, X, Y, Z, O]: ``lax.conv_general_dilated(lhs, rhs, (1, 1, 1), "SAME",
       dimension_numbers=("NDHWC", "DHWIO", "NDHWC"))`` up to round-off.
     """
-    return _forward(lhs, rhs, _transforms(tiles))
+    return _forward(lhs, rhs, _transforms(tiles), point_groups)
 
 
-def _conv3x3_fwd(lhs, rhs, tiles):
-    return conv3x3(lhs, rhs, tiles), (lhs, rhs)
+def _conv3x3_fwd(lhs, rhs, tiles, point_groups):
+    return conv3x3(lhs, rhs, tiles, point_groups), (lhs, rhs)
 
 
-def _conv3x3_bwd(tiles, residuals, g):
+def _conv3x3_bwd(tiles, point_groups, residuals, g):
     lhs, rhs = residuals
     g = g.astype(lhs.dtype)
-    d_lhs = conv3x3(g, jnp.swapaxes(rhs[::-1, ::-1, ::-1], 3, 4), tiles)
+    d_lhs = conv3x3(g, jnp.swapaxes(rhs[::-1, ::-1, ::-1], 3, 4), tiles, point_groups)
     return d_lhs, _kernel_grad(lhs, g, rhs.shape, _transforms(tiles)).astype(rhs.dtype)
 
 
