@@ -100,7 +100,13 @@ def _lead(x: jax.Array, ndim: int) -> jax.Array:
 def world_to_camera(camera: Camera, points_mm: jax.Array) -> jax.Array:
     """World points [..., 3] (mm) -> camera-frame points [..., 3] (mm) of one camera."""
     points_mm = jnp.asarray(points_mm)
-    return (points_mm - _lead(camera.T, points_mm.ndim)) @ jnp.swapaxes(camera.R, -1, -2)
+    d = points_mm - _lead(camera.T, points_mm.ndim)
+    # d @ R^T written out as three scaled columns of R: a [N, 3] x [3, 3] dot runs as a
+    # matrix product of its own on CPU (XLA fuses no dot into a loop), 20 ms for the
+    # CPN grid's 128000 voxels x 5 views on a 2-core AMD EPYC; the adds fuse.
+    r = camera.R
+    cols = [d[..., k:k + 1] * _lead(r[:, k], d.ndim) for k in range(3)]
+    return cols[0] + cols[1] + cols[2]
 
 
 def distort(camera: Camera, xy: jax.Array) -> jax.Array:
