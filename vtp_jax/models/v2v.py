@@ -22,8 +22,9 @@ class V2VNet(nn.Module):
       front_kernel: kernel size of the first conv (7 in the reference).
       bn_axis_name: forwarded to every ``MaskedBatchNorm`` (pool stats over a vmap axis).
       point_groups: forwarded to the 3x3x3 convs (``vtp_jax.ops.winograd.conv3x3``): in
-        V2V nothing runs beside a conv, so the lowest level's (too few x-tiles for
-        x-groups) splits its per-point products to use a second CPU core. 1: off.
+        V2V nothing runs beside a conv, so a level with too few x-tiles for x-groups
+        (the CPN's 20x20x5) splits its per-point products to use a second CPU core.
+        1: off.
     """
 
     out_channels: int
