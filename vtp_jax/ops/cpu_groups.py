@@ -21,3 +21,10 @@ MIN_PARALLEL_GROUPS = EXECUTOR_SPLIT_THRESHOLD + 1
 def group_bounds(n: int, groups: int) -> list[int]:
     """The ``groups + 1`` boundaries of ``groups`` near-equal consecutive ranges of n."""
     return [n * i // groups for i in range(groups + 1)]
+
+
+def group_ranges(n: int, groups: int) -> list[tuple[int, int]]:
+    """[start, stop) of ``min(groups, n)`` (at least one) near-equal consecutive ranges
+    of n."""
+    bounds = group_bounds(n, max(1, min(groups, n)))
+    return list(zip(bounds[:-1], bounds[1:]))

@@ -147,14 +147,15 @@ def conv3d_fft(lhs, rhs, pads, spectrum=None):
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
 def _cached_fft(lhs, rhs, spectrum, pads):
-    return _grouped_fft(lhs, rhs, pads, spectrum)
+    return _grouped_fft(lhs, rhs, pads, spectrum, input_groups=INPUT_GROUPS,
+                        output_groups=OUTPUT_GROUPS)
 
 
 @_cached_fft.defjvp
 def _cached_fft_jvp(pads, primals, tangents):
     lhs, rhs, spectrum = primals
     d_lhs, d_rhs, _ = tangents  # the spectrum is derived data: no derivative of its own
-    out = _grouped_fft(lhs, rhs, pads, spectrum)
+    out = _cached_fft(lhs, rhs, spectrum, pads)
     # The tangents take the ungrouped form: transposed, each group's slice of the
     # spectrum would become a zero-padded copy of the whole (29 GB for the CPN's k7).
     # Bilinear in (lhs, rhs): d(lhs * rhs) = d_lhs * rhs + lhs * d_rhs.
@@ -172,10 +173,10 @@ def _conv3d_fft(lhs, rhs, pads, spectrum):
     return _grouped_fft(lhs, rhs, pads, spectrum, input_groups=1, output_groups=1)
 
 
-def _grouped_fft(lhs, rhs, pads, spectrum, *, input_groups=None, output_groups=None):
+def _grouped_fft(lhs, rhs, pads, spectrum, *, input_groups: int, output_groups: int):
     """The correlation with the input's FFTs in ``input_groups`` groups of channels and
     the channel sum and inverse FFT in ``output_groups`` groups of output channels
-    (default ``INPUT_GROUPS``, ``OUTPUT_GROUPS``; at most C and O).
+    (at most C and O; the cached path passes ``INPUT_GROUPS``, ``OUTPUT_GROUPS``).
 
     Why: XLA's CPU runtime runs one FFT or one fused multiply-reduce on one thread, and
     independent ones on both cores only when more than 8 are ready at once
@@ -190,13 +191,13 @@ def _grouped_fft(lhs, rhs, pads, spectrum, *, input_groups=None, output_groups=N
     # Channels first: the FFTs run over the trailing axes.
     padded = jnp.pad(lhs.transpose(0, 4, 1, 2, 3),
                      ((0, 0), (0, 0), *((0, m - n) for m, n in zip(lengths, spatial))))
-    inputs = _ranges(c, INPUT_GROUPS if input_groups is None else input_groups)
+    inputs = cpu_groups.group_ranges(c, input_groups)
     x_hats = [jnp.fft.rfftn(padded[:, a:e], axes=(2, 3, 4)) for a, e in inputs]
     if spectrum is None:
         spectrum = _kernel_spectrum(rhs, pads, lengths)
     kernel = spectrum.astype(x_hats[0].dtype)  # [C, O, Nx, Ny, Fz]
     ys = []
-    for oa, oe in _ranges(o, OUTPUT_GROUPS if output_groups is None else output_groups):
+    for oa, oe in cpu_groups.group_ranges(o, output_groups):
         # The channel sum as multiply-adds of whole spectra (one fused pass per group; a
         # batched [1, C] x [C, O] matmul per frequency ran several times slower).
         y_hat = functools.reduce(operator.add, (
@@ -205,9 +206,3 @@ def _grouped_fft(lhs, rhs, pads, spectrum, *, input_groups=None, output_groups=N
         y = jnp.fft.irfftn(y_hat, s=lengths, axes=(2, 3, 4)).astype(lhs.dtype)
         ys.append(y[:, :, :out_extent[0], :out_extent[1], :out_extent[2]])
     return jnp.concatenate(ys, axis=1).transpose(0, 2, 3, 4, 1)
-
-
-def _ranges(n: int, groups: int) -> list[tuple[int, int]]:
-    """[start, stop) of ``min(groups, n)`` near-equal consecutive ranges of n."""
-    bounds = cpu_groups.group_bounds(n, max(1, min(groups, n)))
-    return list(zip(bounds[:-1], bounds[1:]))

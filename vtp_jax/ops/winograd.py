@@ -208,8 +208,7 @@ def x_groups(plan: _Plan) -> list[tuple[int, int]]:
     groups = min(MAX_X_GROUPS, plan.sx, plan.sx * tiles_per_x // MIN_GROUP_TILES)
     if len(plan.starts) != 1 or groups < cpu_groups.MIN_PARALLEL_GROUPS:
         return [(0, plan.sx)]
-    bounds = cpu_groups.group_bounds(plan.sx, groups)
-    return list(zip(bounds[:-1], bounds[1:]))
+    return cpu_groups.group_ranges(plan.sx, groups)
 
 
 def _point_products(v, u, groups: int):
@@ -219,9 +218,8 @@ def _point_products(v, u, groups: int):
     dims = (((2,), (1,)), ((0,), (0,)))
     if groups < cpu_groups.MIN_PARALLEL_GROUPS:
         return lax.dot_general(v, u, dims)
-    bounds = cpu_groups.group_bounds(v.shape[0], min(groups, v.shape[0]))
     return jnp.concatenate([lax.dot_general(v[a:e], u[a:e], dims)
-                            for a, e in zip(bounds[:-1], bounds[1:])])
+                            for a, e in cpu_groups.group_ranges(v.shape[0], groups)])
 
 
 def _forward(lhs, rhs, fs, point_groups: int):
@@ -233,7 +231,8 @@ def _forward(lhs, rhs, fs, point_groups: int):
     u = _kernel_transform(rhs, fs)  # [points, C, O]
 
     # Point groups only where nothing else splits the work: one item in one x-group.
-    groups = point_groups if len(plan.starts) == 1 and len(x_groups(plan)) == 1 else 1
+    slabs = x_groups(plan)
+    groups = point_groups if len(plan.starts) == 1 and len(slabs) == 1 else 1
 
     def one(block, n, sx):
         v = _input_transform(block, fs).reshape(_points(fs), -1, lhs.shape[-1])
@@ -246,7 +245,7 @@ def _forward(lhs, rhs, fs, point_groups: int):
     if len(plan.starts) == 1:
         out = jnp.concatenate(
             [one(_x_tiles(padded, plan, a, e, 1), plan.per_item, e - a)
-             for a, e in x_groups(plan)], axis=1)
+             for a, e in slabs], axis=1)
     else:
         out = lax.map(lambda start: one(_item(padded, plan, start, 1), plan.per_item, plan.sx),
                       plan.starts)  # [items, 1, mx sx, my ty, mz tz, O]
