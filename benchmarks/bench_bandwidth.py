@@ -13,7 +13,7 @@ of that bandwidth cannot run much faster without moving fewer bytes, whatever it
 
 Cases: the V2V CPN's single convolutions at 80x80x20 and its lower levels
 (``vtp_jax.ops.conv3d.conv_general_dilated`` as the models call it; the k7 front conv
-with its kernel spectrum computed once, as ``vtp_jax.models.fft_spectra`` does), the
+with its kernel spectrum computed once, as ``vtp_jax.models.kernel_cache`` does), the
 whole CPN forward (``V2VNet(1)``, spectrum cached), and the cpu-small VTP head forward
 (one proposal) for contrast.
 """
@@ -32,7 +32,7 @@ import _hlo_traffic  # noqa: E402
 import bench_conv  # noqa: E402
 import _timing  # noqa: E402
 
-from vtp_jax.models.fft_spectra import with_fft_spectra  # noqa: E402
+from vtp_jax.models.kernel_cache import with_kernel_cache  # noqa: E402
 from vtp_jax.models.v2v import V2VNet  # noqa: E402
 from vtp_jax.models.vtp_head import vtp_head_preset  # noqa: E402
 from vtp_jax.ops import conv3d, fft_conv  # noqa: E402
@@ -67,7 +67,7 @@ def _cpn_case():
     v2v = V2VNet(1)
     x = jax.random.uniform(jax.random.key(0), CPN_SHAPE)
     variables = jax.jit(lambda k: v2v.init(k, x, train=False))(jax.random.key(1))
-    variables = with_fft_spectra(v2v, variables, x, train=False)
+    variables = with_kernel_cache(v2v, variables, x, train=False)
     return jax.jit(lambda v, x: v2v.apply(v, x, train=False)), (variables, x)
 
 

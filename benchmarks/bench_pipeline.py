@@ -15,7 +15,7 @@ both frameworks run the head for those N only, as the reference does at inferenc
 
 JAX: ``vtp_jax.models.detector.VTPNet`` jitted in eval mode (``frame``), and each stage
 jitted on its own to give its share; the CPN's FFT kernel spectrum is computed once
-before the timed frames (``vtp_jax.models.fft_spectra``), as in a frame loop with fixed
+before the timed frames (``vtp_jax.models.kernel_cache``), as in a frame loop with fixed
 weights. PyTorch (``--framework both|torch``): the reference
 structure of ``torch_reference.TorchFramePipeline``, eager, 2 threads, proposals one at a
 time; stage shares from timers inside it. With both, the frameworks alternate run by
@@ -44,7 +44,7 @@ from vtp_jax.geometry.cameras import stack_cameras  # noqa: E402
 from vtp_jax.geometry.projection import aggregate_views  # noqa: E402
 from vtp_jax.geometry.voxels import VoxelGrid  # noqa: E402
 from vtp_jax.models.detector import VTPNet  # noqa: E402
-from vtp_jax.models.fft_spectra import FFT_SPECTRA, with_fft_spectra  # noqa: E402
+from vtp_jax.models.kernel_cache import KERNEL_CACHE, with_kernel_cache  # noqa: E402
 from vtp_jax.models.v2v import V2VNet  # noqa: E402
 from vtp_jax.models.vtp_head import VTP_HEAD_PRESETS, vtp_head_preset  # noqa: E402
 from vtp_jax.ops.nms3d import nms_topk  # noqa: E402
@@ -94,9 +94,11 @@ def _jax_frame(preset, heatmaps_np, cameras, runs, warmup, settle_fn, valid):
         jax.random.key(0))
     info = {"params": sum(x.size for x in jax.tree_util.tree_leaves(variables["params"]))}
     # As a frame loop with fixed weights would: the CPN's k7 kernel spectrum is computed
-    # once, not per frame (vtp_jax.models.fft_spectra).
-    variables = with_fft_spectra(net, variables, heatmaps, cameras, train=False)
-    info["fft_spectra_cached"] = FFT_SPECTRA in variables
+    # once, not per frame (vtp_jax.models.kernel_cache).
+    variables = with_kernel_cache(net, variables, heatmaps, cameras, train=False)
+    info["kernel_cache"] = sorted({path[-1].key for path, _ in
+                                   jax.tree_util.tree_leaves_with_path(
+                                       variables.get(KERNEL_CACHE, {}))})
     threshold = float("-inf")
     if valid < MAX_PROPOSALS:  # this frame's scores decide the threshold
         scores = jax.jit(lambda v: net.apply(v, heatmaps, cameras, train=False)["scores"])(
@@ -124,7 +126,7 @@ def _jax_frame(preset, heatmaps_np, cameras, runs, warmup, settle_fn, valid):
     v2v = V2VNet(1)
     volume_like = jnp.zeros((1, *capture.shape, NUM_JOINTS))
     v2v_vars = jax.jit(lambda k: v2v.init(k, volume_like, train=False))(jax.random.key(1))
-    v2v_vars = with_fft_spectra(v2v, v2v_vars, volume_like, train=False)
+    v2v_vars = with_kernel_cache(v2v, v2v_vars, volume_like, train=False)
     head_vars = jax.jit(lambda k: head.init(
         k, jnp.zeros((MAX_PROPOSALS, *cube.shape, NUM_JOINTS)),
         jnp.ones(MAX_PROPOSALS, bool), train=False))(jax.random.key(2))

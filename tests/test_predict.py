@@ -28,7 +28,7 @@ from vtp_jax.data.shelf_campus import read_detections
 from vtp_jax.geometry.space import estimate_capture_space
 from vtp_jax.geometry.voxels import VoxelGrid
 from vtp_jax.metrics.joints14 import coco17_to_joints14
-from vtp_jax.models import fft_spectra
+from vtp_jax.models import kernel_cache
 from vtp_jax.training import experiment
 
 from conftest import REPO_ROOT
@@ -351,10 +351,11 @@ def test_predict_fn_reuses_its_program_for_another_calibration(checkpoint):
     assert not np.array_equal(first["root_volume"], second["root_volume"])
 
 
-def test_predict_fn_computes_the_fft_spectra_once_per_set_of_weights(checkpoint):
-    """make_predict_fn caches the CPN front conv's kernel spectrum (models.fft_spectra)
-    while it is handed the same weights, recomputes it for new ones (a stale spectrum
-    would give the old CPN's volume), and predicts what the model does without it."""
+def test_predict_fn_computes_the_kernel_cache_once_per_set_of_weights(checkpoint):
+    """make_predict_fn caches the convs' transformed kernels (models.kernel_cache: the CPN
+    front conv's spectrum, the Winograd kernels) while it is handed the same weights,
+    recomputes them for new ones (a stale cache would give the old CPN's volume), and
+    predicts what the model does without them."""
     config = predict.load_run_config(checkpoint)
     config.model.cpn_front_kernel = 7  # the reference's k7, which runs through the FFT
     cameras, _ = experiment.build_cameras(config)
@@ -363,17 +364,17 @@ def test_predict_fn_computes_the_fft_spectra_once_per_set_of_weights(checkpoint)
     variables = jax.jit(experiment.make_init_fn(model, cameras, example))(jax.random.key(3))
     heatmaps = np.random.default_rng(1).uniform(
         size=(2, *example["heatmaps"].shape[1:])).astype(np.float32)
-    real, calls = fft_spectra.with_fft_spectra, []
+    real, calls = kernel_cache.with_kernel_cache, []
 
     def counted(*args, **kwargs):
         out = real(*args, **kwargs)
-        calls.append(fft_spectra.FFT_SPECTRA in out)
+        calls.append(kernel_cache.KERNEL_CACHE in out)
         return out
 
     fn = experiment.make_predict_fn(model, cameras)
-    with mock.patch.object(fft_spectra, "with_fft_spectra", counted):
+    with mock.patch.object(kernel_cache, "with_kernel_cache", counted):
         first, again = fn(variables, heatmaps), fn(variables, heatmaps)
-        assert calls == [True]  # one FFT conv in the CPN, computed once
+        assert calls == [True]  # computed once
         scaled = jax.tree.map(lambda a: a * np.float32(1.5), variables)
         moved = fn(scaled, heatmaps)
         assert calls == [True, True]

@@ -1,6 +1,7 @@
 """The unfolded 3D convolution and its custom backward equal lax.conv_general_dilated
 (values, grads of both paths, jit, vmap)."""
 
+import functools
 from unittest import mock
 
 import jax
@@ -204,6 +205,35 @@ def test_winograd_voxel_floor(getkey, spatial, c, winograd_expected):
     want = _reference(x, w, "SAME")
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4,
                                atol=5e-5 * float(jnp.max(jnp.abs(want))))
+    # winograd_tiles says where a transformed kernel can be cached; passed back, it
+    # gives the same conv, and where the conv is not Winograd's it is refused.
+    tiles = conv3d_ops.winograd_tiles(x, w, (1, 1, 1), "SAME", dimension_numbers=DN)
+    assert (tiles is not None) == winograd_expected
+    cached = functools.partial(conv_general_dilated, window_strides=(1, 1, 1),
+                               padding="SAME", dimension_numbers=DN)
+    if winograd_expected:
+        u = winograd.kernel_transform(w, tiles)
+        np.testing.assert_allclose(
+            np.asarray(jax.jit(lambda a, b, c: cached(a, b, winograd_kernel=c))(x, w, u)),
+            np.asarray(want), rtol=1e-4, atol=5e-5 * float(jnp.max(jnp.abs(want))))
+    else:
+        with pytest.raises(ValueError, match="winograd_kernel was given for a convolution "
+                                             "that does not run as Winograd"):
+            cached(x, w, winograd_kernel=jnp.zeros((6, 6, 6, c, 32)))
+
+
+def test_winograd_tiles_only_where_winograd_runs(getkey):
+    """No Winograd kernel to cache for the FFT's k7 conv, for the bfloat16 products of a
+    wide conv, or off the rewrites' backends; per-axis tiles where Winograd runs."""
+    x = jnp.zeros((1, 20, 20, 5, 128))
+    w3, w7 = jnp.zeros((3, 3, 3, 128, 128)), jnp.zeros((7, 7, 7, 128, 16))
+    args = ((1, 1, 1), "SAME")
+    assert conv3d_ops.winograd_tiles(x, w3, *args, dimension_numbers=DN) == (4, 4, 2)
+    assert conv3d_ops.winograd_tiles(x, w7, *args, dimension_numbers=DN) is None
+    assert conv3d_ops.winograd_tiles(x, w3, *args, dimension_numbers=DN,
+                                     matmul_dtype="bfloat16") is None
+    with mock.patch.object(conv3d_ops, "REWRITE_BACKENDS", ()):
+        assert conv3d_ops.winograd_tiles(x, w3, *args, dimension_numbers=DN) is None
 
 
 @pytest.mark.parametrize("c,winograd_expected", [(128, True), (96, False)])

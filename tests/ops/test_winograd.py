@@ -179,3 +179,50 @@ def test_applies_only_to_3x3x3_same():
     assert not winograd.applies((3, 3, 3, 4, 5), ((0, 0),) * 3)
     assert not winograd.applies((3, 3, 1, 4, 5), ((1, 1), (1, 1), (0, 0)))
     assert not winograd.applies((5, 5, 5, 4, 5), ((2, 2),) * 3)
+
+
+@pytest.mark.parametrize("tiles", [2, 4, (4, 2, 4)])
+@pytest.mark.parametrize("plan", ["whole", "x-groups"])
+def test_a_precomputed_kernel_transform_gives_the_same_conv(getkey, monkeypatch, tiles, plan):
+    """conv3x3 with u = kernel_transform(w) equals the conv without it and lax's, under
+    jit and vmap (one u for a batch of inputs); gradients are the conv's with respect to
+    x and w, and u, derived data, gets a zero cotangent."""
+    if plan == "x-groups":
+        _force_x_groups(monkeypatch)
+    x = jax.random.normal(getkey(), (2, 1, 6, 5, 7, 3))
+    w = jax.random.normal(getkey(), (3, 3, 3, 3, 4))
+    u = jax.jit(winograd.kernel_transform, static_argnums=1)(w, tiles)
+    sizes = tuple(f.size for f in winograd._transforms(tiles))
+    assert u.shape == (*sizes, 3, 4)
+    with_u = jax.jit(jax.vmap(lambda a, b, c: winograd.conv3x3(a, b, tiles, 1, c),
+                              in_axes=(0, None, None)))(x, w, u)
+    without = jax.jit(jax.vmap(lambda a, b: winograd.conv3x3(a, b, tiles),
+                               in_axes=(0, None)))(x, w)
+    scale = float(jnp.max(jnp.abs(without)))
+    np.testing.assert_allclose(np.asarray(with_u), np.asarray(without), rtol=1e-5,
+                               atol=1e-6 * scale)
+    for i in range(2):
+        want = _reference(x[i], w)
+        np.testing.assert_allclose(np.asarray(with_u[i]), np.asarray(want), rtol=1e-4,
+                                   atol=ATOL[tiles] * float(jnp.max(jnp.abs(want))))
+
+    def loss(a, b, c):
+        return jnp.sum(jnp.sin(winograd.conv3x3(a, b, tiles, 1, c)))
+
+    d_x, d_w, d_u = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(x[0], w, u)
+    want_x, want_w = jax.jit(jax.grad(lambda a, b: loss(a, b, None), argnums=(0, 1)))(x[0], w)
+    np.testing.assert_allclose(np.asarray(d_x), np.asarray(want_x), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(d_w), np.asarray(want_w), rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(d_u), np.zeros(u.shape, np.float32))
+
+
+def test_a_kernel_transform_of_other_tiles_or_channels_is_refused(getkey):
+    """u's shape names each axis's tile: one made for (4, 2, 4) tiles is refused for
+    (4, 4, 2), though both have 144 points, and one of another kernel too."""
+    x = jax.random.normal(getkey(), (1, 4, 4, 4, 2))
+    w = jax.random.normal(getkey(), (3, 3, 3, 2, 3))
+    u = winograd.kernel_transform(w, (4, 2, 4))
+    with pytest.raises(ValueError, match=r"u must be \(6, 6, 4, 2, 3\).*another kernel"):
+        winograd.conv3x3(x, w, (4, 4, 2), 1, u)
+    with pytest.raises(ValueError, match=r"u must be \(6, 4, 6, 2, 5\)"):
+        winograd.conv3x3(x, jnp.zeros((3, 3, 3, 2, 5)), (4, 2, 4), 1, u)

@@ -19,7 +19,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from vtp_jax.models import fft_spectra
+from vtp_jax.models import kernel_cache
 from vtp_jax.ops import conv3d as conv3d_ops
 
 
@@ -140,11 +140,11 @@ def conv3d(features: int, kernel_size: int, in_features: int, *, init: str,
         raise ValueError(f"conv3d (vtp_jax/models/layers.py): init must be 'v2v' or 'torch', "
                          f"got {init!r}")
     # The unfolded conv (with its own backward) is the same convolution, several times
-    # faster on CPU (vtp_jax/ops/conv3d.py); FFT convs can reuse a cached kernel spectrum
-    # at inference (vtp_jax/models/fft_spectra.py).
+    # faster on CPU (vtp_jax/ops/conv3d.py); FFT and Winograd convs can reuse their
+    # transformed kernels at inference (vtp_jax/models/kernel_cache.py).
     return nn.Conv(features, (kernel_size,) * 3, padding="SAME", kernel_init=kernel_init,
                    bias_init=bias_init, name=name,
-                   conv_general_dilated_cls=fft_spectra.conv_cls(matmul_dtype, point_groups))
+                   conv_general_dilated_cls=kernel_cache.conv_cls(matmul_dtype, point_groups))
 
 
 class Conv3DBlock(nn.Module):

@@ -47,6 +47,7 @@ import jax
 import jax.numpy as jnp
 
 from vtp_jax.models.attention import SinkhornTransformer
+from vtp_jax.models.kernel_cache import KERNEL_CACHE
 from vtp_jax.models.layers import Conv3DBlock, Res3DBlock, torch_bias_init, torch_kernel_init
 from vtp_jax.ops.mixed_matmul import MATMUL_DTYPES, dense_dot_general
 
@@ -193,8 +194,10 @@ class VTPHead(nn.Module):
             raise ValueError(f"VTPHead (vtp_jax/models/vtp_head.py): eval_chunk must be None "
                              f"or >= 1, got {self.eval_chunk!r}")
         p, chunk = cubes.shape[0], self.eval_chunk
-        # init creates the variables the scan broadcasts, so it runs the batch at once.
-        if train or chunk is None or p <= chunk or self.is_initializing():
+        # init creates the variables the scan broadcasts, and so does a call that stores
+        # the convs' cached kernels (``kernel_cache``): both run the batch at once.
+        if (train or chunk is None or p <= chunk or self.is_initializing()
+                or self.is_mutable_collection(KERNEL_CACHE)):
             return self._volumes(cubes, valid, train)
         steps = -(-p // chunk)
         pad = steps * chunk - p  # padded proposals are invalid: zero cubes, zero volumes

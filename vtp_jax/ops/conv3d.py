@@ -340,7 +340,8 @@ _conv.defvjp(_conv_fwd, _conv_bwd)
 def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
                          rhs_dilation=None, dimension_numbers=None, feature_group_count=1,
                          batch_group_count=1, precision=None, preferred_element_type=None,
-                         *, custom_backward: bool = True, point_groups: int = 1):
+                         *, custom_backward: bool = True, point_groups: int = 1,
+                         winograd_kernel=None):
     """``lax.conv_general_dilated`` with the NDHWC stride-1 case run as an unfolded 2D
     conv (and, with ``custom_backward``, the module doc's backward), on the backends of
     ``REWRITE_BACKENDS`` (elsewhere: ``lax.conv_general_dilated`` itself).
@@ -351,6 +352,9 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
       [kx, ky, kz, C, O], unit strides and dilations, one group.
       custom_backward: the hand-written VJP (reverse mode only); False keeps autodiff's.
       point_groups: ``winograd.conv3x3``'s, for the convs that take Winograd's path.
+      winograd_kernel: None, or for a conv that takes Winograd's path (``winograd_tiles``
+        not None) ``winograd.kernel_transform(rhs, tiles)`` computed earlier, used in
+        place of ``rhs``'s in the forward pass (derivatives stay those of ``rhs``).
 
     Returns:
       [B, X', Y', Z', O], identical in layout and (up to summation order) in value to
@@ -359,6 +363,13 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
     pads = fft_pads(lhs, rhs, window_strides, padding, lhs_dilation, rhs_dilation,
                     dimension_numbers, feature_group_count, batch_group_count,
                     preferred_element_type)
+    winograd_case = custom_backward and _runs_winograd(
+        lhs, rhs, window_strides, padding, lhs_dilation, rhs_dilation, dimension_numbers,
+        feature_group_count, batch_group_count, preferred_element_type)
+    if winograd_kernel is not None and not winograd_case:
+        raise ValueError("conv_general_dilated (vtp_jax/ops/conv3d.py): winograd_kernel "
+                         "was given for a convolution that does not run as Winograd "
+                         f"(lhs {lhs.shape}, rhs {rhs.shape}); see winograd_tiles")
     if pads is not None:
         return fft_conv.conv3d_fft(lhs, rhs, pads)
     if not (rewrites_apply() and _fast_case(lhs, rhs, window_strides, lhs_dilation,
@@ -370,9 +381,9 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
             feature_group_count=feature_group_count, batch_group_count=batch_group_count,
             precision=precision, preferred_element_type=preferred_element_type)
     pads = _pads(lhs, rhs, padding)
-    if custom_backward and _use_winograd(lhs, rhs, pads, preferred_element_type):
+    if winograd_case:
         return winograd.conv3x3(lhs, rhs, winograd.tiles_for(lhs.shape, WINOGRAD_TILE4_MAX_PAD),
-                                point_groups)
+                                point_groups, winograd_kernel)
     products = _use_output_products(rhs.shape)
     if custom_backward:
         fn = _output_products if products else _conv
@@ -393,6 +404,35 @@ def fft_pads(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=
         return None
     pads = _pads(lhs, rhs, padding)
     return pads if _use_fft(lhs, rhs, pads, preferred_element_type) else None
+
+
+def winograd_tiles(lhs, rhs, window_strides, padding, lhs_dilation=None,
+                   rhs_dilation=None, dimension_numbers=None, feature_group_count=1,
+                   batch_group_count=1, preferred_element_type=None, *,
+                   matmul_dtype: str = "float32"):
+    """The (x, y, z) tiles if ``conv_general_dilated_in(matmul_dtype)`` runs this
+    convolution in the Winograd domain (``vtp_jax.ops.winograd``), else None: where a
+    transformed kernel can be cached (``winograd.kernel_transform``)."""
+    case = (lhs, rhs, window_strides, lhs_dilation, rhs_dilation, dimension_numbers,
+            feature_group_count, batch_group_count)
+    if not _runs_winograd(*case[:3], padding, *case[3:], preferred_element_type):
+        return None
+    if _takes_matmuls(*case, matmul_dtype):
+        return None
+    return winograd.tiles_for(lhs.shape, WINOGRAD_TILE4_MAX_PAD)
+
+
+def _runs_winograd(lhs, rhs, window_strides, padding, lhs_dilation, rhs_dilation,
+                   dimension_numbers, feature_group_count, batch_group_count,
+                   preferred_element_type) -> bool:
+    """Whether ``conv_general_dilated`` (custom backward) runs as ``winograd.conv3x3``."""
+    if not (rewrites_apply() and _fast_case(lhs, rhs, window_strides, lhs_dilation,
+                                            rhs_dilation, dimension_numbers,
+                                            feature_group_count, batch_group_count)):
+        return False
+    pads = _pads(lhs, rhs, padding)
+    return (not _use_fft(lhs, rhs, pads, preferred_element_type)
+            and _use_winograd(lhs, rhs, pads, preferred_element_type))
 
 
 conv_general_dilated_autodiff = functools.partial(conv_general_dilated,

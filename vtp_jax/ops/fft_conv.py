@@ -19,7 +19,7 @@ channel sum is an elementwise multiply and reduce over C (a batched complex matm
 products transpose to FFTs and products). Round-off: ~5e-7 of the largest output in
 float32. The kernel spectrum depends on the weights and the input's extent only, so
 inference may compute it once (``kernel_spectrum``) and pass it in: ~100 ms of the CPN's
-~650 ms forward (2-core AMD EPYC, session 12; ``vtp_jax.models.fft_spectra``). With a
+~650 ms forward (2-core AMD EPYC, session 12; ``vtp_jax.models.kernel_cache``). With a
 cached spectrum the FFTs and channel sums run in groups of channels, for a second CPU
 core (``_grouped_fft``).
 """
@@ -113,7 +113,7 @@ def kernel_spectrum(lhs_shape, rhs, pads):
     multiplies with the input's, for an input of shape ``lhs_shape`` [B, X, Y, Z, C].
 
     It depends on the kernel and the input's extent only, so inference over many inputs
-    can compute it once and pass it to ``conv3d_fft`` (``vtp_jax.models.fft_spectra``)."""
+    can compute it once and pass it to ``conv3d_fft`` (``vtp_jax.models.kernel_cache``)."""
     return _kernel_spectrum(rhs, pads, fft_lengths(lhs_shape[1:4], pads))
 
 

@@ -222,13 +222,14 @@ def _point_products(v, u, groups: int):
                             for a, e in cpu_groups.group_ranges(v.shape[0], groups)])
 
 
-def _forward(lhs, rhs, fs, point_groups: int):
+def _forward(lhs, rhs, fs, point_groups: int, u=None):
     b, x, y, z, _ = lhs.shape
     o = rhs.shape[-1]
     plan = _plan(lhs.shape, lhs.shape[-1] + o, lhs.dtype.itemsize, fs)
     padded = _pad(lhs, plan, 1)
     (mx, my, mz), sizes = (f.tile for f in fs), tuple(f.size for f in fs)
-    u = _kernel_transform(rhs, fs)  # [points, C, O]
+    # [points, C, O]
+    u = _kernel_transform(rhs, fs) if u is None else u.reshape(_points(fs), *rhs.shape[3:])
 
     # Point groups only where nothing else splits the work: one item in one x-group.
     slabs = x_groups(plan)
@@ -300,8 +301,21 @@ def _transforms(tiles) -> tuple:
     return tuple(TRANSFORMS[t] for t in tiles)
 
 
+def kernel_transform(rhs, tiles=2):
+    """The transformed kernel U [mx + 2, my + 2, mz + 2, C, O] that ``conv3x3(lhs, rhs,
+    tiles)`` multiplies with its transformed input tiles, for a [3, 3, 3, C, O] kernel.
+
+    It depends on the kernel and the tiles alone, so inference over many inputs can
+    compute it once and pass it to ``conv3x3`` (``vtp_jax.models.kernel_cache``): per
+    call it is ~8x the kernel's floats written (100 MB and ~16 ms for the CPN's 16 convs
+    on the 2-core AMD EPYC Zen 4). Its shape names the tile of each axis, so a transform
+    made for other tiles is refused rather than used."""
+    fs = _transforms(tiles)
+    return _kernel_transform(rhs, fs).reshape(*(f.size for f in fs), *rhs.shape[3:])
+
+
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
-def conv3x3(lhs, rhs, tiles=2, point_groups=1):
+def conv3x3(lhs, rhs, tiles=2, point_groups=1, u=None):
     """Stride-1 3D convolution with a 3x3x3 kernel and one voxel of zero padding per
     side ('SAME'), by Winograd F(mx x my x mz, 3x3x3).
 
@@ -320,23 +334,36 @@ def conv3x3(lhs, rhs, tiles=2, point_groups=1):
         channels: 10.6 -> 9.0 ms forward on the 2-core AMD EPYC Zen 4), not in the VTP
         head, whose transformer branch keeps the second core busy (cpu-small train
         0.95x; benchmarks/RESULTS.md, sessions 17-18). Values are the same either way.
+      u: None, or ``kernel_transform(rhs, tiles)`` computed earlier, used in place of
+        ``rhs``'s in the forward pass. Derivatives are those of the convolution with
+        ``rhs`` (u gets a zero cotangent), so gradients stay exact as long as u is the
+        transform of ``rhs``. ValueError if its shape is not that transform's.
 
     Returns:
       [B, X, Y, Z, O]: ``lax.conv_general_dilated(lhs, rhs, (1, 1, 1), "SAME",
       dimension_numbers=("NDHWC", "DHWIO", "NDHWC"))`` up to round-off.
     """
-    return _forward(lhs, rhs, _transforms(tiles), point_groups)
+    fs = _transforms(tiles)
+    expected = (*(f.size for f in fs), *rhs.shape[3:])
+    if u is not None and tuple(u.shape) != expected:
+        raise ValueError(f"winograd.conv3x3 (vtp_jax/ops/winograd.py): u must be {expected} "
+                         f"(kernel_transform(rhs, {tiles!r})) for rhs {tuple(rhs.shape)} and "
+                         f"lhs {tuple(lhs.shape)}, got {tuple(u.shape)}: it was made for "
+                         "another kernel or input extent")
+    return _forward(lhs, rhs, fs, point_groups, u)
 
 
-def _conv3x3_fwd(lhs, rhs, tiles, point_groups):
-    return conv3x3(lhs, rhs, tiles, point_groups), (lhs, rhs)
+def _conv3x3_fwd(lhs, rhs, tiles, point_groups, u):
+    return conv3x3(lhs, rhs, tiles, point_groups, u), (lhs, rhs, u)
 
 
 def _conv3x3_bwd(tiles, point_groups, residuals, g):
-    lhs, rhs = residuals
+    lhs, rhs, u = residuals
     g = g.astype(lhs.dtype)
     d_lhs = conv3x3(g, jnp.swapaxes(rhs[::-1, ::-1, ::-1], 3, 4), tiles, point_groups)
-    return d_lhs, _kernel_grad(lhs, g, rhs.shape, _transforms(tiles)).astype(rhs.dtype)
+    d_rhs = _kernel_grad(lhs, g, rhs.shape, _transforms(tiles)).astype(rhs.dtype)
+    # u is derived data (the kernel's transform): no cotangent of its own.
+    return d_lhs, d_rhs, None if u is None else jnp.zeros_like(u)
 
 
 conv3x3.defvjp(_conv3x3_fwd, _conv3x3_bwd)

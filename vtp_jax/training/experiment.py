@@ -32,7 +32,7 @@ from vtp_jax.data.detector_noise import DetectorNoise
 from vtp_jax.data.pose_bank import PoseBank
 from vtp_jax.geometry.cameras import Camera, project_points, stack_cameras
 from vtp_jax.geometry.voxels import VoxelGrid
-from vtp_jax.models import fft_spectra
+from vtp_jax.models import kernel_cache
 from vtp_jax.models.registry import get_model
 from vtp_jax.training import loop, optim, warm_start
 
@@ -379,36 +379,37 @@ def make_predict_fn(model, cameras: Camera):
     calibration. Settings read while tracing (``vtp_jax.ops.conv3d``'s dispatch
     constants) therefore take effect for a model's first evaluation in a process.
 
-    The FFT convolutions' kernel spectra (the CPN's k7 front conv, ``models.fft_spectra``)
-    are computed once per set of weights and reused batch after batch; new weight arrays
-    get new spectra.
+    The FFT and Winograd convolutions' transformed kernels (the CPN's k7 front conv and
+    3x3x3 convs, the head's 3x3x3 convs; ``models.kernel_cache``) are computed once per
+    set of weights and reused batch after batch; new weight arrays get new ones.
     """
 
-    cache = {}  # the last parameters seen and their FFT conv spectra
+    cache = {}  # the last parameters seen and their transformed kernels
 
     def predict(variables, heatmaps, roots=None, valid=None):
-        variables = _with_spectra(cache, model, variables, cameras, heatmaps, roots, valid)
+        variables = _with_kernel_cache(cache, model, variables, cameras, heatmaps, roots,
+                                       valid)
         return _predict(model, variables, cameras, heatmaps, roots, valid)
 
     return predict
 
 
-def _with_spectra(cache: dict, model, variables, cameras, heatmaps, roots, valid):
-    """``variables`` with the FFT convs' kernel spectra (``models.fft_spectra``), computed
-    once per set of weights: an evaluation calls ``predict`` batch after batch with the
-    same arrays, so their identity tells whether the cached spectra still hold."""
-    if fft_spectra.FFT_SPECTRA in variables:
+def _with_kernel_cache(cache: dict, model, variables, cameras, heatmaps, roots, valid):
+    """``variables`` with the convs' transformed kernels (``models.kernel_cache``),
+    computed once per set of weights: an evaluation calls ``predict`` batch after batch
+    with the same arrays, so their identity tells whether the cached kernels still hold."""
+    if kernel_cache.KERNEL_CACHE in variables:
         return variables
     leaves = jax.tree.leaves(variables)
     old = cache.get("leaves")
     if old is None or len(old) != len(leaves) or any(a is not b for a, b in zip(old, leaves)):
         first = lambda x: None if x is None else x[0]  # noqa: E731
-        with_spectra = fft_spectra.with_fft_spectra(
+        cached = kernel_cache.with_kernel_cache(
             model, variables, heatmaps[0], cameras, train=False, gt_roots_mm=first(roots),
             gt_valid=first(valid))
-        cache["leaves"], cache["spectra"] = leaves, with_spectra.get(fft_spectra.FFT_SPECTRA)
-    spectra = cache["spectra"]
-    return variables if spectra is None else {**variables, fft_spectra.FFT_SPECTRA: spectra}
+        cache["leaves"], cache["kernels"] = leaves, cached.get(kernel_cache.KERNEL_CACHE)
+    kernels = cache["kernels"]
+    return variables if kernels is None else {**variables, kernel_cache.KERNEL_CACHE: kernels}
 
 
 def make_init_fn(model, cameras: Camera, example: dict):
