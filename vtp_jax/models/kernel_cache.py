@@ -6,10 +6,12 @@ that runs in the Winograd domain (``vtp_jax.ops.winograd``: the 3x3x3 convs of V
 of the VTP head) into a transformed kernel [mx + 2, my + 2, mz + 2, C, O]. Both depend on
 the weights and the input's extent only, yet a jitted frame recomputes them for every
 call: the spectrum ~100 ms of the CPN's ~650 ms forward at 80x80x20 (17 -> 16, a 200 MB
-spectrum; benchmarks/RESULTS.md, session 12), the Winograd kernels ~16 ms of the CPN's
-~300 ms (100 MB for its 16 convs), and for the heads, whose proposal scan XLA does not
-hoist them out of, once per proposal (session 20). With them in the variables'
-``"kernel_cache"`` collection, each call reads them instead.
+spectrum; benchmarks/RESULTS.md, session 12). The Winograd kernels cost the CPN ~16 ms of
+kernel time (100 MB for its 16 convs), which already ran beside its first layers (no
+measurable gain there), but the heads' proposal scan, which XLA does not hoist them out
+of, recomputed them for every proposal: ~1.2 ms of a ~20 ms cpu-small head, 10 heads
+1.04x faster cached (session 20). With them in the variables' ``"kernel_cache"``
+collection, each call reads them instead.
 
 Usage (inference with fixed weights)::
 
