@@ -44,15 +44,19 @@ def test_conv3d_keeps_flax_conv_parameters_and_values(getkey):
         _close(jax.jit(ours.apply)(v_ours, x), plain.apply(v_plain, x))
 
 
+def _noisy(getkey, variables):
+    """Non-trivial weights: V2V's N(0, 0.001) init would make every output tiny."""
+    variables = jax.tree.map(lambda a: a + 0.1 * jax.random.normal(getkey(), a.shape),
+                             variables)
+    variables["batch_stats"] = jax.tree.map(jnp.abs, variables["batch_stats"])
+    return variables
+
+
 def _v2v(getkey, front_kernel=7):
     net = V2VNet(2, widths=TINY, front_kernel=front_kernel)
     x = jax.random.uniform(getkey(), SHAPE)
     variables = jax.jit(lambda k: net.init(k, x, train=False))(getkey())
-    # Non-trivial weights: V2V's N(0, 0.001) init would make every output tiny.
-    variables = jax.tree.map(lambda a: a + 0.1 * jax.random.normal(getkey(), a.shape),
-                             variables)
-    variables["batch_stats"] = jax.tree.map(jnp.abs, variables["batch_stats"])
-    return net, x, variables
+    return net, x, _noisy(getkey, variables)
 
 
 def test_spectra_are_those_of_the_fft_convs_only_and_init_stores_none(getkey):
@@ -121,13 +125,6 @@ def test_no_spectrum_where_the_bfloat16_products_take_the_conv(getkey):
         with_cache = kernel_cache.with_kernel_cache(conv, variables, x)
         assert (kernel_cache.KERNEL_CACHE in with_cache) == expected, dtype
         _close(jax.jit(conv.apply)(with_cache, x), jax.jit(conv.apply)(variables, x))
-
-
-def _noisy(getkey, variables):
-    variables = jax.tree.map(lambda a: a + 0.1 * jax.random.normal(getkey(), a.shape),
-                             variables)
-    variables["batch_stats"] = jax.tree.map(jnp.abs, variables["batch_stats"])
-    return variables
 
 
 def _cached_names(tree) -> dict[str, str]:
@@ -204,3 +201,8 @@ def test_the_heads_proposal_scan_reads_the_cached_kernels(getkey):
     got, want = apply(with_cache, cubes), apply(variables, cubes)
     _close(got, want)
     np.testing.assert_array_equal(np.asarray(got[1]), 0.0)  # the invalid proposal
+    # The scan reads the cache rather than transforming the kernels itself: a doubled
+    # cached kernel moves the volumes.
+    doubled = {**with_cache, kernel_cache.KERNEL_CACHE: jax.tree.map(
+        lambda a: 2 * a, with_cache[kernel_cache.KERNEL_CACHE])}
+    assert not np.allclose(np.asarray(apply(doubled, cubes)), np.asarray(want))
