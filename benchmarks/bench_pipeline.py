@@ -14,8 +14,9 @@ heatmaps are random and the weights untrained, so the proposal scores mean nothi
 both frameworks run the head for those N only, as the reference does at inference.
 
 JAX: ``vtp_jax.models.detector.VTPNet`` jitted in eval mode (``frame``), and each stage
-jitted on its own to give its share; the CPN's FFT kernel spectrum is computed once
-before the timed frames (``vtp_jax.models.kernel_cache``), as in a frame loop with fixed
+jitted on its own to give its share; the convs' transformed kernels (the CPN's FFT
+spectrum, the Winograd kernels of the CPN and the heads) are computed once before the
+timed frames and stages (``vtp_jax.models.kernel_cache``), as in a frame loop with fixed
 weights. PyTorch (``--framework both|torch``): the reference
 structure of ``torch_reference.TorchFramePipeline``, eager, 2 threads, proposals one at a
 time; stage shares from timers inside it. With both, the frameworks alternate run by
@@ -93,8 +94,8 @@ def _jax_frame(preset, heatmaps_np, cameras, runs, warmup, settle_fn, valid):
     variables = jax.jit(lambda k: net.init(k, heatmaps, cameras, train=False))(
         jax.random.key(0))
     info = {"params": sum(x.size for x in jax.tree_util.tree_leaves(variables["params"]))}
-    # As a frame loop with fixed weights would: the CPN's k7 kernel spectrum is computed
-    # once, not per frame (vtp_jax.models.kernel_cache).
+    # As a frame loop with fixed weights would: the convs' transformed kernels are
+    # computed once, not per frame (vtp_jax.models.kernel_cache).
     variables = with_kernel_cache(net, variables, heatmaps, cameras, train=False)
     info["kernel_cache"] = sorted({path[-1].key for path, _ in
                                    jax.tree_util.tree_leaves_with_path(
@@ -127,9 +128,12 @@ def _jax_frame(preset, heatmaps_np, cameras, runs, warmup, settle_fn, valid):
     volume_like = jnp.zeros((1, *capture.shape, NUM_JOINTS))
     v2v_vars = jax.jit(lambda k: v2v.init(k, volume_like, train=False))(jax.random.key(1))
     v2v_vars = with_kernel_cache(v2v, v2v_vars, volume_like, train=False)
-    head_vars = jax.jit(lambda k: head.init(
-        k, jnp.zeros((MAX_PROPOSALS, *cube.shape, NUM_JOINTS)),
-        jnp.ones(MAX_PROPOSALS, bool), train=False))(jax.random.key(2))
+    cubes_like = jnp.zeros((MAX_PROPOSALS, *cube.shape, NUM_JOINTS))
+    all_valid = jnp.ones(MAX_PROPOSALS, bool)
+    head_vars = jax.jit(lambda k: head.init(k, cubes_like, all_valid, train=False))(
+        jax.random.key(2))
+    # The heads' stage reads the cache too, as the frame's proposal scan does.
+    head_vars = with_kernel_cache(head, head_vars, cubes_like, all_valid, train=False)
     agg_cpn = jax.jit(lambda hm, cams: aggregate_views(hm, cams, capture, input_wh=INPUT_WH,
                                                        channels_last=True))
     cpn = jax.jit(lambda v, vol: v2v.apply(v, vol[None], train=False)[0, ..., 0])
