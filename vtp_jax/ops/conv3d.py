@@ -372,6 +372,9 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
                          f"(lhs {lhs.shape}, rhs {rhs.shape}); see winograd_tiles")
     if pads is not None:
         return fft_conv.conv3d_fft(lhs, rhs, pads)
+    if winograd_case:  # _runs_winograd has checked the backend and the fast case
+        return winograd.conv3x3(lhs, rhs, winograd.tiles_for(lhs.shape, WINOGRAD_TILE4_MAX_PAD),
+                                point_groups, winograd_kernel)
     if not (rewrites_apply() and _fast_case(lhs, rhs, window_strides, lhs_dilation,
                                             rhs_dilation, dimension_numbers,
                                             feature_group_count, batch_group_count)):
@@ -381,9 +384,6 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
             feature_group_count=feature_group_count, batch_group_count=batch_group_count,
             precision=precision, preferred_element_type=preferred_element_type)
     pads = _pads(lhs, rhs, padding)
-    if winograd_case:
-        return winograd.conv3x3(lhs, rhs, winograd.tiles_for(lhs.shape, WINOGRAD_TILE4_MAX_PAD),
-                                point_groups, winograd_kernel)
     products = _use_output_products(rhs.shape)
     if custom_backward:
         fn = _output_products if products else _conv
