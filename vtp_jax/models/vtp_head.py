@@ -78,7 +78,9 @@ class VTPHead(nn.Module):
       attention_options: extra options of the attention function (e.g. num_iters,
         temperature, value_fix); ``bucket_size`` is added for bucketed attentions.
       stochastic_eval: also draw Gumbel noise in eval (released-library behaviour).
-      remat: rematerialise the transformer blocks (memory for compute).
+      remat: rematerialise the transformer blocks (memory for compute). At VTP's
+        depths it only costs: cpu-small's train step ran 0.88x, paper's 0.92x, with
+        XLA's peak unchanged (benchmarks/RESULTS.md, session 22).
       output_scale_init: initial BN scale of the last decoder block. 1.0 is the released
         code's (PyTorch default): the output is then batch-normalised to unit spread and
         the beta = 100 soft-argmax starts as a near-argmax at a random voxel, with tiny,
