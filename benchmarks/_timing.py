@@ -4,6 +4,7 @@ Every timed callable must block until its result is ready (``jax.block_until_rea
 JAX; PyTorch CPU ops are synchronous). Times are wall-clock seconds (``perf_counter``).
 """
 
+import contextlib
 import dataclasses
 import os
 import resource
@@ -251,6 +252,40 @@ def xla_flops(compiled) -> float:
     """FLOPs of a compiled JAX program by XLA's cost analysis (NaN where it has none)."""
     cost = compiled.cost_analysis()
     if isinstance(cost, (list, tuple)):  # older jax: one dict per program
+        cost = cost[0] if cost else {}
+    return float((cost or {}).get("flops", float("nan")))
+
+
+@contextlib.contextmanager
+def direct_convolutions():
+    """Convolutions traced inside run as XLA's own (``lax.conv_general_dilated``): none
+    of ``vtp_jax.ops.conv3d``'s rewrites (Winograd, FFT, unfolds). Trace-time only: a
+    program compiled before or after is unaffected."""
+    from vtp_jax.ops import conv3d
+
+    saved = conv3d.REWRITE_BACKENDS
+    conv3d.REWRITE_BACKENDS = ()
+    try:
+        yield
+    finally:
+        conv3d.REWRITE_BACKENDS = saved
+
+
+def model_flops(fn: Callable, *args) -> float:
+    """The model's FLOPs for ``fn(*args)``: XLA's cost analysis of the lowered program
+    with direct convolutions (``direct_convolutions``), the count a direct convolution
+    executes whatever algorithm runs it. This is how issue 7 counts the reference's
+    work (349 GFLOP per ``released`` train step) and what model-FLOP utilisation
+    divides by; Winograd and the FFT execute fewer FLOPs than this (``xla_flops`` of the
+    compiled program). Lowered, not compiled: the unoptimised program's count is within
+    1 % of the compiled one's at the head presets, for a fraction of the time."""
+    import jax
+
+    # A fresh function object: jit's trace cache must not hand back a rewritten trace.
+    with direct_convolutions():
+        lowered = jax.jit(lambda *a: fn(*a)).lower(*args)
+    cost = lowered.cost_analysis()
+    if isinstance(cost, (list, tuple)):
         cost = cost[0] if cost else {}
     return float((cost or {}).get("flops", float("nan")))
 

@@ -16,9 +16,16 @@ threads have gone idle (``_timing.settle``; ``--no-settle`` times them back to b
 Also reported: JAX compile time (lower + compile) and XLA's compiled memory analysis
 (arguments + outputs + temporaries - aliases), torch's first-call time, the process
 RSS, parameter counts (they must agree: the script fails otherwise), FLOPs from XLA's
-cost analysis of the JAX programs (used for both frameworks: same computation) and
-achieved FLOP/s as a fraction of a float32 4096^2 matmul measured in the same run in
-each framework. torch uses 2 threads.
+cost analysis of the JAX programs, and achieved FLOP/s as a fraction of a float32
+4096^2 matmul measured in the same run in each framework, on two counts (used for both
+frameworks: same computation):
+- ``GFLOP`` / ``%peak``: what the compiled JAX program executes (Winograd and FFT
+  convolutions execute fewer FLOPs than a direct convolution);
+- ``model GFLOP`` / ``model %peak``: the model's FLOPs, the same programs with direct
+  convolutions (``_timing.model_flops``), which is how issue 7 counts the reference's
+  work (349 GFLOP per ``released`` train step, "about 60 %" of the matmul rate):
+  model-FLOP utilisation, which can pass 100 % where a fast algorithm saves work.
+torch uses 2 threads.
 
 The PyTorch side needs the ``bench-torch`` extra (torch 2.13.0 CPU,
 sinkhorn-transformer 0.11.4); ``--framework jax`` runs without it.
@@ -121,6 +128,7 @@ def build_jax(preset: str, cubes_np, gt_np, forward_only: bool, matmul_dtype="fl
     info = {"params": count_params(params)}
     fwd, compiled, info["compile_forward_s"] = _compile(forward, params, stats, cubes)
     info["flops_forward"] = _timing.xla_flops(compiled)
+    info["model_flops_forward"] = _timing.model_flops(forward, params, stats, cubes)
     info["xla_peak_mb_forward"] = _peak_mb(compiled)
     fwd_fn = lambda: jax.block_until_ready(fwd(params, stats, cubes))  # noqa: E731
     info["first_forward_s"] = _timing.time_once(fwd_fn)
@@ -132,6 +140,8 @@ def build_jax(preset: str, cubes_np, gt_np, forward_only: bool, matmul_dtype="fl
             train_step, params, stats, opt_state, cubes, gt, key, np.int32(0),
             donate=(0, 1, 2))
         info["flops_train"] = _timing.xla_flops(compiled)
+        info["model_flops_train"] = _timing.model_flops(
+            train_step, params, stats, opt_state, cubes, gt, key, np.int32(0))
         info["xla_peak_mb_train"] = _peak_mb(compiled)
         # The state is carried (and donated) from step to step, as in a training loop.
         state = [jax.tree.map(jnp.copy, (params, stats, opt_state)), 0]
@@ -208,7 +218,9 @@ def bench_preset(preset, args, peaks):
                                      settle_fn=_timing.settle_fn(args))
         times = measured.times
         result[f"{phase}_rounds"] = measured.summary()
-        flops = built["jax"][0].get(f"flops_{phase}") if "jax" in built else None
+        jax_info = built["jax"][0] if "jax" in built else {}
+        flops = jax_info.get(f"flops_{phase}")
+        model = jax_info.get(f"model_flops_{phase}")
         for fw in frameworks:
             t = _timing.median(times[fw])
             entry = result[fw]
@@ -216,6 +228,9 @@ def bench_preset(preset, args, peaks):
             if flops is not None and peaks.get(fw):
                 entry[f"{phase}_flops_per_s"] = flops / t
                 entry[f"{phase}_frac_of_matmul"] = flops / t / peaks[fw]
+            if model is not None and peaks.get(fw):
+                entry[f"{phase}_model_flops_per_s"] = model / t
+                entry[f"{phase}_model_frac_of_matmul"] = model / t / peaks[fw]
         if len(frameworks) == 2:
             ratios = _timing.pair_ratios(times["torch"], times["jax"])
             result[f"{phase}_speedup"] = _timing.median(ratios)
@@ -237,9 +252,12 @@ def _rows(results, phases):
                 if fw in r:
                     row[f"{fw} ms"] = 1e3 * r[fw][f"{phase}_s"]
                     row[f"{fw} %peak"] = 100 * r[fw].get(f"{phase}_frac_of_matmul", np.nan)
+                    row[f"{fw} model %peak"] = 100 * r[fw].get(
+                        f"{phase}_model_frac_of_matmul", np.nan)
                     row[f"{fw} params"] = r[fw]["params"]
             if "jax" in r:
                 row["GFLOP"] = r["jax"].get(f"flops_{phase}", np.nan) / 1e9
+                row["model GFLOP"] = r["jax"].get(f"model_flops_{phase}", np.nan) / 1e9
                 row["compile s"] = r["jax"].get(f"compile_{phase}_s")
                 row["XLA MB"] = r["jax"].get(f"xla_peak_mb_{phase}")
             if target_frac is not None:
@@ -287,8 +305,8 @@ def main():
     results = [bench_preset(preset, args, peaks) for preset in args.preset]
     phases = ["forward"] if args.forward_only else ["forward", "train"]
     columns = ["preset", "P", "phase", "jax ms", "torch ms", "speedup", "pairs IQR", "dropped",
-               "target", "GFLOP", "jax %peak", "torch %peak", "target %peak", "compile s",
-               "XLA MB"]
+               "target", "GFLOP", "jax %peak", "torch %peak", "model GFLOP",
+               "jax model %peak", "torch model %peak", "target %peak", "compile s", "XLA MB"]
     _timing.print_table(_rows(results, phases), [
         c for c in columns if c not in ("torch ms", "pairs IQR") or "torch" in frameworks])
     print(_timing.DROPPED_LEGEND)

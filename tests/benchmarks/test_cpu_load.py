@@ -173,6 +173,7 @@ def test_bench_head_reports_its_rounds(tmp_path):
          "--json", str(out)], capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-2000:]
     assert "| dropped |" in run.stdout and "dropped: rounds discarded" in run.stdout
+    assert "| model GFLOP |" in run.stdout
     report = json.loads(out.read_text())
     assert report["max_foreign_share"] == _cpu_load.MAX_FOREIGN_SHARE
     assert report["unrolled_threefry"] is True  # vtp_jax.cpu_threefry, as train.py runs
@@ -183,3 +184,5 @@ def test_bench_head_reports_its_rounds(tmp_path):
     assert rounds["rounds"] == 2 + rounds["discarded_rounds"]
     assert len(rounds["foreign_cpu_share"]) == len(result["forward_speedup_runs"]) == 2
     assert len(result["jax"]["forward_runs_s"]) == len(result["torch"]["forward_runs_s"]) == 2
+    # Both FLOP counts of the forward: the model's (direct convolutions) and the executed.
+    assert result["jax"]["model_flops_forward"] > 0 and result["jax"]["flops_forward"] > 0

@@ -96,3 +96,49 @@ def test_only_alternating_benchmarks_take_no_settle():
     assert _timing.settle_fn(alternating.parse_args([])) is _timing.settle
     with pytest.raises(SystemExit):
         single.parse_args(["--no-settle"])
+
+
+def _winograd_conv():
+    """A 3x3x3 'SAME' 16 -> 24 conv on 16^3 voxels (one Winograd conv on the CPU) and its
+    inputs."""
+    import jax.numpy as jnp
+
+    from vtp_jax.ops import conv3d
+
+    def conv(x, w):
+        return conv3d.conv_general_dilated(x, w, (1, 1, 1), "SAME",
+                                           dimension_numbers=("NDHWC", "DHWIO", "NDHWC"))
+
+    return conv, jnp.ones((1, 16, 16, 16, 16)), jnp.ones((3, 3, 3, 16, 24))
+
+
+def test_model_flops_count_the_direct_convolution_that_winograd_undercuts():
+    import jax
+
+    from vtp_jax.ops import conv3d
+
+    conv, x, w = _winograd_conv()
+    # A direct 'SAME' conv multiplies and adds C * O per in-volume tap of each output
+    # voxel: 3 n - 2 taps along an axis of n.
+    taps = sum(0 <= i + d < 16 for i in range(16) for d in (-1, 0, 1))
+    assert taps == 3 * 16 - 2
+    expected = 2 * 16 * 24 * taps**3
+    assert _timing.model_flops(conv, x, w) == expected
+    # Its gradient (input and kernel): two such products; the forward is dead code.
+    grad = jax.grad(lambda x, w: conv(x, w).sum(), argnums=(0, 1))
+    assert _timing.model_flops(grad, x, w) == 2 * expected
+    # The Winograd program that runs executes far fewer, and is still the one jit runs
+    # after the direct-convolution count: the switch is trace-time and restored.
+    executed = _timing.xla_flops(jax.jit(conv).lower(x, w).compile())
+    assert 0 < executed < expected / 3
+    assert conv3d.REWRITE_BACKENDS == ("cpu",)
+
+
+def test_direct_convolutions_restores_the_rewrites_after_an_error():
+    from vtp_jax.ops import conv3d
+
+    with pytest.raises(RuntimeError, match="inside"):
+        with _timing.direct_convolutions():
+            assert not conv3d.rewrites_apply()
+            raise RuntimeError("inside")
+    assert conv3d.rewrites_apply()
