@@ -236,16 +236,31 @@ def peak_rss_mb() -> float:
     return peak / 2**20 if sys.platform == "darwin" else peak / 2**10  # bytes vs KiB
 
 
-def jax_matmul_flops(*, runs: int = 3, n: int = MATMUL_N) -> float:
-    """Achieved float32 FLOP/s of a jitted n^3 JAX matmul (median of ``runs``)."""
+def jax_matmul(n: int = MATMUL_N) -> tuple[Callable[[], object], float]:
+    """A blocking jitted n^3 float32 JAX matmul and its FLOPs (2 n^3), to time in the
+    rounds of what it is compared with (``alternate``)."""
     import jax
     import jax.numpy as jnp
 
     a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
     b = jax.random.normal(jax.random.key(1), (n, n), jnp.float32)
     mm = jax.jit(jnp.matmul)
-    fn = lambda: jax.block_until_ready(mm(a, b))  # noqa: E731
-    return 2.0 * n**3 / median(time_runs(fn, runs=runs, warmup=1))
+    return (lambda: jax.block_until_ready(mm(a, b))), 2.0 * n**3
+
+
+def jax_matmul_flops(*, runs: int = 3, n: int = MATMUL_N) -> float:
+    """Achieved float32 FLOP/s of a jitted n^3 JAX matmul (median of ``runs``)."""
+    fn, flops = jax_matmul(n)
+    return flops / median(time_runs(fn, runs=runs, warmup=1))
+
+
+def utilisation(flops: float, step_s: Sequence[float], rates: Sequence[float]) -> float:
+    """Median over rounds of ``flops / step_s[i] / rates[i]``: a step's achieved FLOP/s as
+    a fraction of the matmul rate measured in its own round (``rates``, FLOP/s)."""
+    if len(step_s) != len(rates) or not step_s:
+        raise ValueError(f"utilisation (benchmarks/_timing.py): need one matmul rate per "
+                         f"step time, got {len(rates)} rates for {len(step_s)} times")
+    return median([flops / s / rate for s, rate in zip(step_s, rates)])
 
 
 def xla_flops(compiled) -> float:
@@ -303,15 +318,20 @@ def jax_stream(n: int = STREAM_N) -> tuple[Callable[[], object], int]:
     return (lambda: jax.block_until_ready(scale(x))), 2 * 4 * x.size
 
 
-def torch_matmul_flops(*, runs: int = 3, n: int = MATMUL_N) -> float:
-    """Achieved float32 FLOP/s of an n^3 ``torch.mm`` under the current thread setting."""
+def torch_matmul(n: int = MATMUL_N) -> tuple[Callable[[], object], float]:
+    """An n^3 float32 ``torch.mm`` (under the current thread setting) and its FLOPs."""
     import torch
 
     gen = torch.Generator().manual_seed(0)
     a = torch.randn(n, n, generator=gen)
     b = torch.randn(n, n, generator=gen)
-    fn = lambda: torch.mm(a, b)  # noqa: E731
-    return 2.0 * n**3 / median(time_runs(fn, runs=runs, warmup=1))
+    return (lambda: torch.mm(a, b)), 2.0 * n**3
+
+
+def torch_matmul_flops(*, runs: int = 3, n: int = MATMUL_N) -> float:
+    """Achieved float32 FLOP/s of an n^3 ``torch.mm`` under the current thread setting."""
+    fn, flops = torch_matmul(n)
+    return flops / median(time_runs(fn, runs=runs, warmup=1))
 
 
 def add_conv_path_flags(parser) -> None:

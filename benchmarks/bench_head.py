@@ -25,6 +25,9 @@ frameworks: same computation):
   convolutions (``_timing.model_flops``), which is how issue 7 counts the reference's
   work (349 GFLOP per ``released`` train step, "about 60 %" of the matmul rate):
   model-FLOP utilisation, which can pass 100 % where a fast algorithm saves work.
+%peak is the median over rounds of step FLOP/s over the matmul rate; for the presets
+with a %peak target (``released``, ``paper``) each round times the matmul too, in each
+framework, and the step is set against its own round's rate (the JSON keeps them).
 torch uses 2 threads.
 
 The PyTorch side needs the ``bench-torch`` extra (torch 2.13.0 CPU,
@@ -212,25 +215,43 @@ def bench_preset(preset, args, peaks):
             raise SystemExit(f"bench_head: parameter counts differ for {preset}: jax {pj} "
                              f"vs torch {pt}")
     phases = ["forward"] if args.forward_only else ["forward", "train"]
+    # Where the matmul rate is a target's yardstick, each round also times the matmul
+    # in each framework, so that every step time is set against the rate of its own
+    # round: the host's rate swings within minutes (120-200 GFLOP/s within the hour).
+    matmuls = {}
+    if TARGETS.get(preset, (None, None))[1] is not None and args.matmul_runs > 0:
+        matmuls = {f"{fw} matmul": (_timing.jax_matmul if fw == "jax"
+                                    else _timing.torch_matmul)() for fw in frameworks}
     for phase in phases:
         fns = {fw: built[fw][1 if phase == "forward" else 2] for fw in frameworks}
+        fns.update({name: fn for name, (fn, _) in matmuls.items()})
         measured = _timing.alternate(fns, runs=args.runs, warmup=args.warmup,
                                      settle_fn=_timing.settle_fn(args))
         times = measured.times
         result[f"{phase}_rounds"] = measured.summary()
         jax_info = built["jax"][0] if "jax" in built else {}
-        flops = jax_info.get(f"flops_{phase}")
-        model = jax_info.get(f"model_flops_{phase}")
+        counts = {"": jax_info.get(f"flops_{phase}"),
+                  "model_": jax_info.get(f"model_flops_{phase}")}
         for fw in frameworks:
             t = _timing.median(times[fw])
             entry = result[fw]
             entry[f"{phase}_s"], entry[f"{phase}_runs_s"] = t, times[fw]
-            if flops is not None and peaks.get(fw):
-                entry[f"{phase}_flops_per_s"] = flops / t
-                entry[f"{phase}_frac_of_matmul"] = flops / t / peaks[fw]
-            if model is not None and peaks.get(fw):
-                entry[f"{phase}_model_flops_per_s"] = model / t
-                entry[f"{phase}_model_frac_of_matmul"] = model / t / peaks[fw]
+            if f"{fw} matmul" in matmuls:
+                mm_flops = matmuls[f"{fw} matmul"][1]
+                rates = [mm_flops / s for s in times[f"{fw} matmul"]]
+                entry[f"{phase}_matmul_runs_flops_per_s"] = rates
+                entry[f"{phase}_matmul_flops_per_s"] = _timing.median(rates)
+            else:
+                rates = [peaks[fw]] * len(times[fw]) if peaks.get(fw) else None
+            for prefix, flops in counts.items():
+                if flops is not None and rates:
+                    entry[f"{phase}_{prefix}flops_per_s"] = flops / t
+                    entry[f"{phase}_{prefix}frac_of_matmul"] = _timing.utilisation(
+                        flops, times[fw], rates)
+        if matmuls:
+            print(f"[{preset}] {phase}: matmul in the rounds " + ", ".join(
+                f"{fw} {result[fw][f'{phase}_matmul_flops_per_s'] / 1e9:.1f}"
+                for fw in frameworks) + " GFLOP/s")
         if len(frameworks) == 2:
             ratios = _timing.pair_ratios(times["torch"], times["jax"])
             result[f"{phase}_speedup"] = _timing.median(ratios)
@@ -276,7 +297,8 @@ def main():
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--forward-only", action="store_true")
     parser.add_argument("--matmul-runs", type=int, default=3,
-                        help="timed 4096^2 matmuls per framework (0: skip)")
+                        help="timed 4096^2 matmuls per framework at the start (0: skip them "
+                             "and the matmuls in released's and paper's rounds)")
     parser.add_argument("--torch-threads", type=int, default=2)
     parser.add_argument("--matmul-dtype", choices=("float32", "bfloat16"), default="float32",
                         help="JAX head's Dense products (VTPHead.matmul_dtype); torch stays "

@@ -142,3 +142,15 @@ def test_direct_convolutions_restores_the_rewrites_after_an_error():
             assert not conv3d.rewrites_apply()
             raise RuntimeError("inside")
     assert conv3d.rewrites_apply()
+
+
+def test_utilisation_sets_each_round_against_its_own_matmul_rate():
+    step_s = [1.0, 2.0, 3.0]
+    rates = [300.0, 100.0, 200.0]  # FLOP/s of the matmul in the same rounds
+    per_round = 1000.0 / np.array(step_s) / np.array(rates)  # 3.33, 5, 1.67
+    got = _timing.utilisation(1000.0, step_s, rates)
+    assert got == pytest.approx(np.median(per_round))
+    # Not the median step over the median rate (1000 / 2 / 200 = 2.5).
+    assert got != pytest.approx(1000.0 / np.median(step_s) / np.median(rates))
+    with pytest.raises(ValueError, match="one matmul rate per step time"):
+        _timing.utilisation(1.0, [1.0, 2.0], [1.0])
