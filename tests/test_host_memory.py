@@ -57,6 +57,30 @@ def test_switch_off_by_environment():
     assert _probe(apply=True, env_switch="0") == ("False", 0)
 
 
+# Frees 2.4 GiB of heap blocks at once (three of 800 MiB, each below the mmap
+# threshold) and prints the resident-set growth that survives.
+_TRIM_PROBE = """
+import numpy as np
+from vtp_jax import host_memory
+applied = host_memory.keep_freed_host_memory()
+def rss_mib():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * 4096 / 2**20
+before = rss_mib()
+blocks = [np.ones(800 * 2**20 // 8) for _ in range(3)]
+del blocks
+print(applied, round(rss_mib() - before))
+"""
+
+
+@glibc_linux
+def test_the_heap_is_not_trimmed_however_much_is_freed_at_once():
+    """More than the largest positive trim threshold (2 GiB - 1) freed at the top of the
+    heap stays mapped: the policy turns trimming off rather than raising its bar."""
+    applied, kept = _run_probe(_TRIM_PROBE).stdout.split()
+    assert applied == "True" and int(kept) >= 2300, kept
+
+
 # Prints whether the policy applied, the program's temporary buffer (MiB), the fewest
 # page faults of three runs after the first, and whether async dispatch is on.
 _XLA_PROBE = """

@@ -44,8 +44,13 @@ _M_MMAP_THRESHOLD = -3
 # Blocks up to this size come from the heap (larger ones are still mapped anew); mallopt
 # takes a C int, so this is the most it can be.
 MMAP_THRESHOLD_BYTES = 2 ** 31 - 1
-# Free memory at the top of the heap is returned to the system only above this size.
-TRIM_THRESHOLD_BYTES = 2 ** 31 - 1
+# Free memory at the top of the heap is never returned to the system: -1 turns glibc's
+# trimming off (mallopt(3)). The largest positive setting, 2 GiB - 1, still trimmed
+# whenever more than that lay free at the top at once, as when a process runs two
+# frameworks' steps in turn: the paper head's JAX train step then faulted up to
+# 436,000 pages (1.7 GB) back in, 2.9 -> 4.9 s, alternated with PyTorch's in one
+# process (benchmarks/RESULTS.md, session 23).
+TRIM_THRESHOLD_BYTES = -1
 
 ENV_SWITCH = "VTP_KEEP_FREED_MEMORY"
 _OFF_VALUES = ("0", "false", "no", "off")
