@@ -293,7 +293,10 @@ def model_flops(fn: Callable, *args) -> float:
     work (349 GFLOP per ``released`` train step) and what model-FLOP utilisation
     divides by; Winograd and the FFT execute fewer FLOPs than this (``xla_flops`` of the
     compiled program). Lowered, not compiled: the unoptimised program's count is within
-    1 % of the compiled one's at the head presets, for a fraction of the time."""
+    1 % of the compiled one's at the head presets, for a fraction of the time. With
+    bfloat16 products (``conv3d.conv_general_dilated_in("bfloat16")``) the wide convs
+    stay matrix products over the padded taps: 14 % above the direct count for a
+    128 -> 128 conv at 16^3, 7 % at 30^3."""
     import jax
 
     # A fresh function object: jit's trace cache must not hand back a rewritten trace.
