@@ -263,9 +263,10 @@ def utilisation(flops: float, step_s: Sequence[float], rates: Sequence[float]) -
     return median([flops / s / rate for s, rate in zip(step_s, rates)])
 
 
-def xla_flops(compiled) -> float:
-    """FLOPs of a compiled JAX program by XLA's cost analysis (NaN where it has none)."""
-    cost = compiled.cost_analysis()
+def xla_flops(program) -> float:
+    """FLOPs of a compiled (or lowered) JAX program by XLA's cost analysis (NaN where it
+    has none)."""
+    cost = program.cost_analysis()
     if isinstance(cost, (list, tuple)):  # older jax: one dict per program
         cost = cost[0] if cost else {}
     return float((cost or {}).get("flops", float("nan")))
@@ -302,10 +303,7 @@ def model_flops(fn: Callable, *args) -> float:
     # A fresh function object: jit's trace cache must not hand back a rewritten trace.
     with direct_convolutions():
         lowered = jax.jit(lambda *a: fn(*a)).lower(*args)
-    cost = lowered.cost_analysis()
-    if isinstance(cost, (list, tuple)):
-        cost = cost[0] if cost else {}
-    return float((cost or {}).get("flops", float("nan")))
+    return xla_flops(lowered)
 
 
 def jax_stream(n: int = STREAM_N) -> tuple[Callable[[], object], int]:
