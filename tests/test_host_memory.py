@@ -13,8 +13,8 @@ from vtp_jax import host_memory
 from conftest import run_python
 
 
-# Prints the resident-set growth (MiB) that survives freeing a 64 MiB numpy block, and
-# whether the policy was applied.
+# Prints the resident-set growth (MiB) that survives freeing {count} numpy blocks of
+# {mib} MiB at once, and whether the policy was applied.
 _PROBE = """
 import numpy as np
 from vtp_jax import host_memory
@@ -23,8 +23,8 @@ def rss_mib():
     with open("/proc/self/statm") as f:
         return int(f.read().split()[1]) * 4096 / 2**20
 before = rss_mib()
-block = np.ones(64 * 2**20 // 8)  # touched: every page mapped
-del block
+blocks = [np.ones({mib} * 2**20 // 8) for _ in range({count})]  # touched: every page mapped
+del blocks
 print(applied, round(rss_mib() - before))
 """
 
@@ -40,8 +40,10 @@ def _run_probe(code: str, env_switch: str | None = None, timeout: int = 120):
     return run_python(code, {host_memory.ENV_SWITCH: env_switch}, timeout)
 
 
-def _probe(apply: bool, env_switch: str | None = None) -> tuple[str, int]:
-    applied, kept = _run_probe(_PROBE.format(apply=apply), env_switch).stdout.split()
+def _probe(apply: bool, env_switch: str | None = None, *, mib: int = 64,
+           count: int = 1) -> tuple[str, int]:
+    code = _PROBE.format(apply=apply, mib=mib, count=count)
+    applied, kept = _run_probe(code, env_switch).stdout.split()
     return applied, int(kept)
 
 
@@ -57,28 +59,13 @@ def test_switch_off_by_environment():
     assert _probe(apply=True, env_switch="0") == ("False", 0)
 
 
-# Frees 2.4 GiB of heap blocks at once (three of 800 MiB, each below the mmap
-# threshold) and prints the resident-set growth that survives.
-_TRIM_PROBE = """
-import numpy as np
-from vtp_jax import host_memory
-applied = host_memory.keep_freed_host_memory()
-def rss_mib():
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * 4096 / 2**20
-before = rss_mib()
-blocks = [np.ones(800 * 2**20 // 8) for _ in range(3)]
-del blocks
-print(applied, round(rss_mib() - before))
-"""
-
-
 @glibc_linux
 def test_the_heap_is_not_trimmed_however_much_is_freed_at_once():
     """More than the largest positive trim threshold (2 GiB - 1) freed at the top of the
-    heap stays mapped: the policy turns trimming off rather than raising its bar."""
-    applied, kept = _run_probe(_TRIM_PROBE).stdout.split()
-    assert applied == "True" and int(kept) >= 2300, kept
+    heap (three 800 MiB blocks, each below the mmap threshold) stays mapped: the policy
+    turns trimming off rather than raising its bar."""
+    applied, kept = _probe(apply=True, mib=800, count=3)
+    assert applied == "True" and kept >= 2300, kept
 
 
 # Prints whether the policy applied, the program's temporary buffer (MiB), the fewest

@@ -98,26 +98,18 @@ def test_only_alternating_benchmarks_take_no_settle():
         single.parse_args(["--no-settle"])
 
 
-def _winograd_conv():
-    """A 3x3x3 'SAME' 16 -> 24 conv on 16^3 voxels (one Winograd conv on the CPU) and its
-    inputs."""
+def test_model_flops_count_the_direct_convolution_that_winograd_undercuts():
+    import jax
     import jax.numpy as jnp
 
     from vtp_jax.ops import conv3d
 
+    # A 3x3x3 'SAME' 16 -> 24 conv on 16^3 voxels: one Winograd conv on the CPU.
     def conv(x, w):
         return conv3d.conv_general_dilated(x, w, (1, 1, 1), "SAME",
                                            dimension_numbers=("NDHWC", "DHWIO", "NDHWC"))
 
-    return conv, jnp.ones((1, 16, 16, 16, 16)), jnp.ones((3, 3, 3, 16, 24))
-
-
-def test_model_flops_count_the_direct_convolution_that_winograd_undercuts():
-    import jax
-
-    from vtp_jax.ops import conv3d
-
-    conv, x, w = _winograd_conv()
+    x, w = jnp.ones((1, 16, 16, 16, 16)), jnp.ones((3, 3, 3, 16, 24))
     # A direct 'SAME' conv multiplies and adds C * O per in-volume tap of each output
     # voxel: 3 n - 2 taps along an axis of n.
     taps = sum(0 <= i + d < 16 for i in range(16) for d in (-1, 0, 1))
