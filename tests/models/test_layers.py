@@ -1,13 +1,19 @@
 """Tests for vtp_jax.models.layers (MaskedBatchNorm and the 3D blocks)."""
 
+import functools
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vtp_jax.models.layers import (Conv3DBlock, Deconv3DBlock, MaskedBatchNorm, MaxPool3D,
-                                   Res3DBlock, count_params)
+from jax.test_util import check_grads
+
+from vtp_jax.models import kernel_cache
+from vtp_jax.models.layers import (ConcatConv3d, Conv3DBlock, Deconv3DBlock, MaskedBatchNorm,
+                                   MaxPool3D, Res3DBlock, count_params, conv3d)
+from vtp_jax.ops import conv3d as conv3d_ops
 
 
 pytestmark = pytest.mark.usefixtures("fast_compiles")
@@ -123,3 +129,69 @@ def test_v2v_init_statistics(getkey):
     bound = 1.0 / np.sqrt(32 * 27)
     assert float(jnp.abs(t["params"]["Conv_0"]["kernel"]).max()) <= bound + 1e-7
     assert float(jnp.abs(t["params"]["Conv_0"]["bias"]).max()) <= bound + 1e-7
+
+
+@pytest.mark.parametrize("widths,apart", [((128, 128), True), ((64, 64), False)])
+def test_concat_conv_is_the_conv_of_the_concatenation(getkey, widths, apart):
+    """ConcatConv3d on [a | b] has conv3d's parameters on the concatenation (same names,
+    shapes and initial values) and its outputs and gradients, whether it convolves the
+    parts apart (both in the Winograd domain) or concatenates them (64-channel parts take
+    the output products); apart, each part's transformed kernel is cached on its own."""
+    parts = [jax.random.normal(getkey(), (1, 16, 16, 8, c)) for c in widths]
+    assert conv3d_ops.convolves_parts_apart(
+        parts, jnp.zeros((3, 3, 3, sum(widths), 17))) == apart
+    whole = jnp.concatenate(parts, axis=-1)
+    ours, ref = ConcatConv3d(17, 3, weight_init="torch"), conv3d(17, 3, whole.shape[-1], init="torch")
+    key = getkey()
+    v_ours = jax.jit(lambda k: ours.init(k, parts))(key)
+    v_ref = jax.jit(lambda k: ref.init(k, whole))(key)
+    assert jax.tree.structure(v_ours) == jax.tree.structure(v_ref)
+    for a, b in zip(jax.tree.leaves(v_ours), jax.tree.leaves(v_ref)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    want = jax.jit(ref.apply)(v_ref, whole)
+    scale = float(jnp.abs(want).max())
+    got = jax.jit(ours.apply)(v_ours, parts)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4, atol=5e-5 * scale)
+
+    def loss(module, variables, x):
+        return jnp.sum(jnp.sin(module.apply(variables, x)))
+
+    g_ours = jax.jit(jax.grad(functools.partial(loss, ours), argnums=(0, 1)))(v_ours, parts)
+    g_ref = jax.jit(jax.grad(functools.partial(loss, ref), argnums=(0, 1)))(v_ref, whole)
+    g_ref_parts = jnp.split(g_ref[1], np.cumsum(widths)[:-1], axis=-1)
+    for a, b in zip(jax.tree.leaves(g_ours), jax.tree.leaves((g_ref[0], g_ref_parts))):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-3,
+                                   atol=1e-4 * float(jnp.abs(b).max()))
+    cached = kernel_cache.with_kernel_cache(ours, v_ours, parts)
+    convs = sorted(cached[kernel_cache.KERNEL_CACHE])
+    assert convs == (["KernelCachingConv_0", "KernelCachingConv_1"] if apart
+                     else ["KernelCachingConv_0"])
+    np.testing.assert_allclose(np.asarray(jax.jit(ours.apply)(cached, parts)),
+                               np.asarray(got), rtol=1e-5, atol=1e-6 * scale)
+
+
+def test_concat_conv_grads_apart(getkey):
+    """The apart form's gradients (parameters and both parts) against finite differences;
+    reverse mode only, as the convs' custom backward supports."""
+    parts = [jax.random.normal(getkey(), (1, 16, 16, 8, 128)) for _ in range(2)]
+    conv = ConcatConv3d(17, 3, weight_init="torch")
+    variables = conv.init(getkey(), parts)
+    assert conv3d_ops.convolves_parts_apart(parts, variables["params"]["kernel"])
+    check_grads(lambda p, a, b: conv.apply({"params": p}, [a, b]),
+                (variables["params"], *parts), order=1, modes=("rev",), atol=5e-2,
+                rtol=5e-2, eps=1e-2)
+
+
+def test_conv_block_takes_channel_parts(getkey):
+    """Conv3DBlock on [a, b] is Conv3DBlock on their concatenation (params, outputs)."""
+    parts = [jax.random.normal(getkey(), (2, 4, 4, 4, c)) for c in (3, 2)]
+    whole = jnp.concatenate(parts, axis=-1)
+    block = Conv3DBlock(5, 3, weight_init="torch")
+    key = getkey()
+    v_parts = block.init(key, parts, train=False)
+    v_whole = block.init(key, whole, train=False)
+    for a, b in zip(jax.tree.leaves(v_parts), jax.tree.leaves(v_whole)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    y_parts, _ = _run(block, parts, v_parts)
+    y_whole, _ = _run(block, whole, v_whole)
+    np.testing.assert_allclose(np.asarray(y_parts), np.asarray(y_whole), atol=1e-5)

@@ -282,3 +282,23 @@ def test_rewrites_only_on_listed_backends(getkey, monkeypatch):
                                                 dimension_numbers=DN)
     for got, exp in zip(jax.grad(loss(conv()), (0, 1))(x, w), jax.grad(loss(ref), (0, 1))(x, w)):
         np.testing.assert_array_equal(np.asarray(got), np.asarray(exp))
+
+
+def test_parts_are_convolved_apart_where_each_runs_in_the_winograd_domain():
+    """The decoder's [conv | transformer] -> J: apart where each part's conv runs as
+    Winograd (128 + 128 -> 17 at 16^3, the paper decoder's 256 + 256 at 32^3 alike),
+    concatenated where a part would take the output products (64 + 64 -> 17, cpu-small),
+    for a wide output, for one part and off the rewrites' backends. (With bfloat16
+    products a thin conv stays float32 Winograd, so its parts stay apart too.)"""
+    parts = [jnp.zeros((1, 16, 16, 16, 128))] * 2
+    thin, wide = jnp.zeros((3, 3, 3, 256, 17)), jnp.zeros((3, 3, 3, 256, 256))
+    assert conv3d_ops.convolves_parts_apart(parts, thin)
+    assert not conv3d_ops.convolves_parts_apart(parts, wide)
+    assert not conv3d_ops.convolves_parts_apart(
+        [jnp.zeros((1, 16, 16, 16, 64))] * 2, jnp.zeros((3, 3, 3, 128, 17)))
+    assert not conv3d_ops.convolves_parts_apart(parts[:1], jnp.zeros((3, 3, 3, 128, 17)))
+    assert conv3d_ops.convolves_parts_apart(parts, thin, matmul_dtype="bfloat16")
+    with mock.patch.object(conv3d_ops, "REWRITE_BACKENDS", ()):
+        assert not conv3d_ops.convolves_parts_apart(parts, thin)
+    with pytest.raises(ValueError, match="parts have 256 channels in all, the kernel 255"):
+        conv3d_ops.convolves_parts_apart(parts, jnp.zeros((3, 3, 3, 255, 17)))

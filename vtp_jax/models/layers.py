@@ -120,6 +120,16 @@ def torch_bias_init(fan_in: int) -> Initializer:
         key, shape, dtype, -bound, bound)
 
 
+def _conv_inits(init: str, in_features: int, kernel_size: int):
+    """(kernel_init, bias_init) of ``conv3d``'s ``init``."""
+    if init == "v2v":
+        return nn.initializers.normal(0.001), nn.initializers.zeros
+    if init == "torch":
+        return torch_kernel_init(), torch_bias_init(in_features * kernel_size ** 3)
+    raise ValueError(f"conv3d (vtp_jax/models/layers.py): init must be 'v2v' or 'torch', "
+                     f"got {init!r}")
+
+
 def conv3d(features: int, kernel_size: int, in_features: int, *, init: str,
            name: str | None = None, matmul_dtype: str = "float32",
            point_groups: int = 1) -> nn.Conv:
@@ -131,14 +141,7 @@ def conv3d(features: int, kernel_size: int, in_features: int, *, init: str,
     (``vtp_jax.ops.conv3d.conv_general_dilated_in``). ``point_groups``: see
     ``vtp_jax.ops.winograd.conv3x3`` (> 1 only where nothing runs beside the conv).
     """
-    if init == "v2v":
-        kernel_init, bias_init = nn.initializers.normal(0.001), nn.initializers.zeros
-    elif init == "torch":
-        kernel_init = torch_kernel_init()
-        bias_init = torch_bias_init(in_features * kernel_size ** 3)
-    else:
-        raise ValueError(f"conv3d (vtp_jax/models/layers.py): init must be 'v2v' or 'torch', "
-                         f"got {init!r}")
+    kernel_init, bias_init = _conv_inits(init, in_features, kernel_size)
     # The unfolded conv (with its own backward) is the same convolution, several times
     # faster on CPU (vtp_jax/ops/conv3d.py); FFT and Winograd convs can reuse their
     # transformed kernels at inference (vtp_jax/models/kernel_cache.py).
@@ -160,11 +163,54 @@ class Conv3DBlock(nn.Module):
 
     @nn.compact
     def __call__(self, x, mask=None, *, train: bool):
-        x = conv3d(self.features, self.kernel_size, x.shape[-1], init=self.weight_init,
-                   matmul_dtype=self.matmul_dtype, point_groups=self.point_groups)(x)
+        """``x``: [B, X, Y, Z, C], or a list of such arrays, the channel parts of one input
+        (``ConcatConv3d``: the same block as on their concatenation)."""
+        if isinstance(x, (list, tuple)):
+            x = ConcatConv3d(self.features, self.kernel_size, weight_init=self.weight_init,
+                             matmul_dtype=self.matmul_dtype, point_groups=self.point_groups,
+                             name="Conv_0")(x)
+        else:
+            x = conv3d(self.features, self.kernel_size, x.shape[-1], init=self.weight_init,
+                       matmul_dtype=self.matmul_dtype, point_groups=self.point_groups)(x)
         x = MaskedBatchNorm(axis_name=self.bn_axis_name, scale_init=self.bn_scale_init)(
             x, mask, train=train)
         return nn.relu(x)
+
+
+class ConcatConv3d(nn.Module):
+    """``conv3d`` of the channel concatenation of ``parts`` [B, X, Y, Z, C_i], with the
+    parameters of ``conv3d`` on it ("kernel" [k, k, k, sum C_i, O], "bias" [O], the same
+    initial values under the same name).
+
+    Where ``conv3d_ops.convolves_parts_apart`` says so (every part's conv in the
+    Winograd domain, a thin output: the VTP decoder's [conv | transformer] input) it is
+    the sum of one conv per part over that part's slice of the kernel, which skips the
+    concatenated copy; otherwise the conv of the concatenation. Either way each conv is
+    a ``KernelCachingConv``, so the transformed kernels can be cached for inference."""
+
+    features: int
+    kernel_size: int = 3
+    weight_init: str = "v2v"  # "v2v" or "torch", see conv3d
+    matmul_dtype: str = "float32"  # see conv3d
+    point_groups: int = 1  # see conv3d
+
+    @nn.compact
+    def __call__(self, parts):
+        in_features = sum(part.shape[-1] for part in parts)
+        kernel_init, bias_init = _conv_inits(self.weight_init, in_features, self.kernel_size)
+        kernel = self.param("kernel", kernel_init,
+                            (self.kernel_size,) * 3 + (in_features, self.features))
+        bias = self.param("bias", bias_init, (self.features,)).reshape(1, 1, 1, 1, -1)
+        conv = kernel_cache.conv_cls(self.matmul_dtype, self.point_groups)
+        args = ((1, 1, 1), "SAME", (1, 1, 1), (1, 1, 1), ("NDHWC", "DHWIO", "NDHWC"))
+        if not conv3d_ops.convolves_parts_apart(parts, kernel, matmul_dtype=self.matmul_dtype):
+            return conv()(jnp.concatenate(parts, axis=-1), kernel, *args) + bias
+        out, lo = bias, 0
+        for part in parts:
+            hi = lo + part.shape[-1]
+            out = conv()(part, kernel[:, :, :, lo:hi], *args) + out
+            lo = hi
+        return out
 
 
 class Res3DBlock(nn.Module):

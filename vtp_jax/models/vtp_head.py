@@ -236,10 +236,11 @@ class VTPHead(nn.Module):
         if self.branches != "conv":
             source = conv if self.convs_before_embedding else cubes
             features.append(self._transformer_branch(source, train))  # [P, X, Y, Z, E]
-        x = jnp.concatenate(features, axis=-1)  # [P, X, Y, Z, C2 + E]
         kw = dict(weight_init="torch", bn_axis_name=self.bn_axis_name,
                   matmul_dtype=self.matmul_dtype)
-        x = Conv3DBlock(self.num_joints, 3, **kw)(x, valid, train=train)
+        # The conv of [conv | transformer] (C2 + E channels), which ConcatConv3d may
+        # compute without concatenating them.
+        x = Conv3DBlock(self.num_joints, 3, **kw)(features, valid, train=train)
         x = Conv3DBlock(self.num_joints, 3, bn_scale_init=self.output_scale_init, **kw)(
             x, valid, train=train)
         return jnp.where(valid[:, None, None, None, None], x, 0.0)

@@ -36,6 +36,10 @@ voxels (V2V's, the VTP conv branch's, and the thin-output ones with at least
 with little padding, else tiles of 2, F(2, 3): up to 8x fewer multiplies; its own backward;
 ``WINOGRAD_MIN_CHANNELS``, ``WINOGRAD_MIN_VOXELS``, ``WINOGRAD_TILE4_MAX_PAD``).
 
+A conv of a channel concatenation whose parts each run in the Winograd domain (the VTP
+decoder's [conv | transformer] input) is cheaper as one conv per part, summed
+(``convolves_parts_apart``; ``vtp_jax.models.layers.ConcatConv3d`` builds it).
+
 Kernels of at least 5x5x5 taps (V2V's 7x7x7 front conv) run through the FFT
 (``vtp_jax.ops.fft_conv``: one complex multiply-add per frequency and channel pair
 instead of k^3 per voxel; autodiff's backward, forward mode included) while the
@@ -420,6 +424,37 @@ def winograd_tiles(lhs, rhs, window_strides, padding, lhs_dilation=None,
     if _takes_matmuls(*case, matmul_dtype):
         return None
     return winograd.tiles_for(lhs.shape, WINOGRAD_TILE4_MAX_PAD)
+
+
+def convolves_parts_apart(parts, rhs, padding="SAME", *, matmul_dtype: str = "float32"
+                          ) -> bool:
+    """Whether the 'SAME'-style conv of the channel concatenation of ``parts`` (each [B,
+    X, Y, Z, C_i]) with ``rhs`` [kx, ky, kz, sum C_i, O] runs as one conv per part over
+    its slice of ``rhs``, summed, instead of on the concatenated copy.
+
+    Where every part's own conv runs in the Winograd domain and the output is thin (the
+    VTP decoder's [conv | transformer] -> J), the two forms do the same transforms and
+    products: a Winograd product sums over the input channels, and the transforms work
+    channel by channel. Apart, the concatenation's copy goes (the paper decoder's 512
+    channels at 32^3, 19 ms of a ~960 ms head forward) at the cost of one more thin
+    output transform and an O-channel sum: paper head forward 1.036x, train step 1.042x
+    on the 2-core AMD EPYC Zen 4 (benchmarks/RESULTS.md, session 24). A part too thin
+    for the Winograd domain would run as output products instead, which lost (train
+    0.74x at cpu-small, session 20): then the parts are concatenated.
+    """
+    if len(parts) < 2 or not _use_output_products(rhs.shape):
+        return False
+    bounds = [0]
+    for part in parts:
+        bounds.append(bounds[-1] + part.shape[-1])
+    if bounds[-1] != rhs.shape[3]:
+        raise ValueError(f"convolves_parts_apart (vtp_jax/ops/conv3d.py): the parts have "
+                         f"{bounds[-1]} channels in all, the kernel {rhs.shape[3]} inputs")
+    return all(
+        winograd_tiles(part, rhs[:, :, :, lo:hi], (1, 1, 1), padding,
+                       dimension_numbers=("NDHWC", "DHWIO", "NDHWC"),
+                       matmul_dtype=matmul_dtype) is not None
+        for part, lo, hi in zip(parts, bounds[:-1], bounds[1:]))
 
 
 def _runs_winograd(lhs, rhs, window_strides, padding, lhs_dilation, rhs_dilation,
