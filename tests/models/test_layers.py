@@ -131,17 +131,26 @@ def test_v2v_init_statistics(getkey):
     assert float(jnp.abs(t["params"]["Conv_0"]["bias"]).max()) <= bound + 1e-7
 
 
-@pytest.mark.parametrize("widths,apart", [((128, 128), True), ((64, 64), False)])
-def test_concat_conv_is_the_conv_of_the_concatenation(getkey, widths, apart):
+@pytest.fixture
+def small_winograd(monkeypatch):
+    """Winograd from 128 voxels (not 2000), so that small volumes of 24-channel parts and
+    16 outputs take it: the decoder's cases at a size quick to check."""
+    monkeypatch.setattr(conv3d_ops, "WINOGRAD_MIN_VOXELS", 128)
+
+
+@pytest.mark.parametrize("widths,apart", [((24, 24), True), ((12, 36), False)])
+def test_concat_conv_is_the_conv_of_the_concatenation(getkey, small_winograd, widths, apart):
     """ConcatConv3d on [a | b] has conv3d's parameters on the concatenation (same names,
     shapes and initial values) and its outputs and gradients, whether it convolves the
-    parts apart (both in the Winograd domain) or concatenates them (64-channel parts take
-    the output products); apart, each part's transformed kernel is cached on its own."""
-    parts = [jax.random.normal(getkey(), (1, 16, 16, 8, c)) for c in widths]
+    parts apart (both in the Winograd domain) or concatenates them (a 12-channel part is
+    under Winograd's channel floor); apart, each part's transformed kernel is cached on
+    its own."""
+    parts = [jax.random.normal(getkey(), (1, 8, 8, 8, c)) for c in widths]
     assert conv3d_ops.convolves_parts_apart(
-        parts, jnp.zeros((3, 3, 3, sum(widths), 17))) == apart
+        parts, jnp.zeros((3, 3, 3, sum(widths), 16))) == apart
     whole = jnp.concatenate(parts, axis=-1)
-    ours, ref = ConcatConv3d(17, 3, weight_init="torch"), conv3d(17, 3, whole.shape[-1], init="torch")
+    ours = ConcatConv3d(16, 3, weight_init="torch")
+    ref = conv3d(16, 3, whole.shape[-1], init="torch")
     key = getkey()
     v_ours = jax.jit(lambda k: ours.init(k, parts))(key)
     v_ref = jax.jit(lambda k: ref.init(k, whole))(key)
@@ -163,21 +172,21 @@ def test_concat_conv_is_the_conv_of_the_concatenation(getkey, widths, apart):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-3,
                                    atol=1e-4 * float(jnp.abs(b).max()))
     cached = kernel_cache.with_kernel_cache(ours, v_ours, parts)
-    convs = sorted(cached[kernel_cache.KERNEL_CACHE])
-    assert convs == (["KernelCachingConv_0", "KernelCachingConv_1"] if apart
-                     else ["KernelCachingConv_0"])
+    convs = sorted(cached.get(kernel_cache.KERNEL_CACHE, {}))
+    # Concatenated, the thin 48 -> 16 conv takes the output products: nothing to cache.
+    assert convs == (["KernelCachingConv_0", "KernelCachingConv_1"] if apart else [])
     np.testing.assert_allclose(np.asarray(jax.jit(ours.apply)(cached, parts)),
                                np.asarray(got), rtol=1e-5, atol=1e-6 * scale)
 
 
-def test_concat_conv_grads_apart(getkey):
+def test_concat_conv_grads_apart(getkey, small_winograd):
     """The apart form's gradients (parameters and both parts) against finite differences;
     reverse mode only, as the convs' custom backward supports."""
-    parts = [jax.random.normal(getkey(), (1, 16, 16, 8, 128)) for _ in range(2)]
-    conv = ConcatConv3d(17, 3, weight_init="torch")
+    parts = [jax.random.normal(getkey(), (1, 8, 8, 4, 24)) for _ in range(2)]
+    conv = ConcatConv3d(16, 3, weight_init="torch")
     variables = conv.init(getkey(), parts)
     assert conv3d_ops.convolves_parts_apart(parts, variables["params"]["kernel"])
-    check_grads(lambda p, a, b: conv.apply({"params": p}, [a, b]),
+    check_grads(jax.jit(lambda p, a, b: conv.apply({"params": p}, [a, b])),
                 (variables["params"], *parts), order=1, modes=("rev",), atol=5e-2,
                 rtol=5e-2, eps=1e-2)
 

@@ -354,14 +354,17 @@ def test_bfloat16_matmuls_keep_parameters_and_stay_close_to_float32():
 
 
 def test_decoder_convolves_its_two_branches_apart_where_winograd_runs(monkeypatch):
-    """With 128 conv and 128 transformer channels at 16^3 each half of the decoder's first
-    conv (256 -> 17 joints) runs in the Winograd domain, so the head convolves them apart
-    (``conv3d.convolves_parts_apart``): the same parameters and, in eval and in a
-    training step, the same volumes and gradients as on their concatenation."""
+    """Where each half of the decoder's first conv runs in the Winograd domain (here 24
+    conv and 24 transformer channels -> 16 joints on an 8^3 cube, with Winograd's voxel
+    floor lowered to 256 for a quick check; at paper and released 256 + 256 -> 17 on
+    32^3 and 30^3) the head convolves them apart (``conv3d.convolves_parts_apart``):
+    the same parameters and, in eval and in training, the same volumes as on their
+    concatenation (``tests/models/test_layers.py`` checks the gradients)."""
     from vtp_jax.ops import conv3d as conv3d_ops
 
-    head = vtp_head_preset("cpu-small", 17, depth=1, embed_dim=128, conv_widths=(16, 128))
-    cubes = jax.random.uniform(jax.random.key(0), (2, 16, 16, 16, 17))
+    monkeypatch.setattr(conv3d_ops, "WINOGRAD_MIN_VOXELS", 256)
+    head = vtp_head_preset("cpu-tiny", 16, embed_dim=24, conv_widths=(16, 24))
+    cubes = jax.random.uniform(jax.random.key(0), (2, 8, 8, 8, 16))
     valid = jnp.array([True, True])
     variables = jax.jit(lambda k: head.init(k, cubes, valid, train=False))(jax.random.key(1))
     calls = []
@@ -369,19 +372,17 @@ def test_decoder_convolves_its_two_branches_apart_where_winograd_runs(monkeypatc
     monkeypatch.setattr(conv3d_ops, "convolves_parts_apart",
                         lambda *a, **k: calls.append(real(*a, **k)) or calls[-1])
 
-    def volumes_and_grads():
-        def loss(params):
-            vol, _ = head.apply({**variables, "params": params}, cubes, valid, train=True,
-                                rngs={"dropout": jax.random.key(2), "gumbel": jax.random.key(3)},
-                                mutable=["batch_stats"])
-            return jnp.sum(vol ** 2), vol
-        (_, train_vol), grads = jax.value_and_grad(loss, has_aux=True)(variables["params"])
-        return head.apply(variables, cubes, valid, train=False), train_vol, grads
+    def volumes():
+        train_vol, _ = head.apply(variables, cubes, valid, train=True,
+                                  rngs={"dropout": jax.random.key(2),
+                                        "gumbel": jax.random.key(3)},
+                                  mutable=["batch_stats"])
+        return head.apply(variables, cubes, valid, train=False), train_vol
 
-    apart = jax.jit(volumes_and_grads)()
+    apart = jax.jit(volumes)()
     assert calls and all(calls)
     monkeypatch.setattr(conv3d_ops, "convolves_parts_apart", lambda *a, **k: False)
-    together = jax.jit(volumes_and_grads)()
+    together = jax.jit(volumes)()
     for a, b in zip(jax.tree.leaves(apart), jax.tree.leaves(together)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-3,
                                    atol=1e-4 * float(jnp.abs(b).max()))
