@@ -286,7 +286,8 @@ def test_rewrites_only_on_listed_backends(getkey, monkeypatch):
 
 def test_parts_are_convolved_apart_where_each_runs_in_the_winograd_domain():
     """The decoder's [conv | transformer] -> J: apart where each part's conv runs as
-    Winograd (128 + 128 -> 17 at 16^3, the paper decoder's 256 + 256 at 32^3 alike),
+    Winograd (128 + 128 -> 17 at 16^3; the paper decoder's 256 + 256 at 32^3 is the same
+    case, larger),
     concatenated where a part would take the output products (64 + 64 -> 17, cpu-small),
     for a wide output, for one part and off the rewrites' backends. (With bfloat16
     products a thin conv stays float32 Winograd, so its parts stay apart too.)"""

@@ -437,8 +437,8 @@ def convolves_parts_apart(parts, rhs, padding="SAME", *, matmul_dtype: str = "fl
     products: a Winograd product sums over the input channels, and the transforms work
     channel by channel. Apart, the concatenation's copy goes (the paper decoder's 512
     channels at 32^3, 19 ms of a ~960 ms head forward) at the cost of one more thin
-    output transform and an O-channel sum: paper head forward 1.036x, train step 1.042x
-    on the 2-core AMD EPYC Zen 4 (benchmarks/RESULTS.md, session 24). A part too thin
+    output transform and an O-channel sum: paper head forward 1.030-1.036x, train step
+    1.030-1.042x on the 2-core AMD EPYC Zen 4 (benchmarks/RESULTS.md, session 24). A part too thin
     for the Winograd domain would run as output products instead, which lost (train
     0.74x at cpu-small, session 20): then the parts are concatenated.
     """
