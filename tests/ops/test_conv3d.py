@@ -287,10 +287,10 @@ def test_rewrites_only_on_listed_backends(getkey, monkeypatch):
 def test_parts_are_convolved_apart_where_each_runs_in_the_winograd_domain():
     """The decoder's [conv | transformer] -> J: apart where each part's conv runs as
     Winograd (128 + 128 -> 17 at 16^3; the paper decoder's 256 + 256 at 32^3 is the same
-    case, larger),
-    concatenated where a part would take the output products (64 + 64 -> 17, cpu-small),
-    for a wide output, for one part and off the rewrites' backends. (With bfloat16
-    products a thin conv stays float32 Winograd, so its parts stay apart too.)"""
+    case, larger), concatenated where a part would take the output products (64 + 64 ->
+    17, cpu-small), for a wide output, for one part and off the rewrites' backends.
+    (With bfloat16 products a thin conv stays float32 Winograd, so its parts stay apart
+    too.)"""
     parts = [jnp.zeros((1, 16, 16, 16, 128))] * 2
     thin, wide = jnp.zeros((3, 3, 3, 256, 17)), jnp.zeros((3, 3, 3, 256, 256))
     assert conv3d_ops.convolves_parts_apart(parts, thin)

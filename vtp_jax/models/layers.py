@@ -205,11 +205,9 @@ class ConcatConv3d(nn.Module):
         args = ((1, 1, 1), "SAME", (1, 1, 1), (1, 1, 1), ("NDHWC", "DHWIO", "NDHWC"))
         if not conv3d_ops.convolves_parts_apart(parts, kernel, matmul_dtype=self.matmul_dtype):
             return conv()(jnp.concatenate(parts, axis=-1), kernel, *args) + bias
-        out, lo = bias, 0
-        for part in parts:
-            hi = lo + part.shape[-1]
-            out = conv()(part, kernel[:, :, :, lo:hi], *args) + out
-            lo = hi
+        out = bias
+        for part, part_kernel in zip(parts, conv3d_ops.part_kernels(parts, kernel)):
+            out = conv()(part, part_kernel, *args) + out
         return out
 
 

@@ -444,17 +444,29 @@ def convolves_parts_apart(parts, rhs, padding="SAME", *, matmul_dtype: str = "fl
     """
     if len(parts) < 2 or not _use_output_products(rhs.shape):
         return False
-    bounds = [0]
-    for part in parts:
-        bounds.append(bounds[-1] + part.shape[-1])
-    if bounds[-1] != rhs.shape[3]:
-        raise ValueError(f"convolves_parts_apart (vtp_jax/ops/conv3d.py): the parts have "
-                         f"{bounds[-1]} channels in all, the kernel {rhs.shape[3]} inputs")
     return all(
-        winograd_tiles(part, rhs[:, :, :, lo:hi], (1, 1, 1), padding,
+        winograd_tiles(part, kernel, (1, 1, 1), padding,
                        dimension_numbers=("NDHWC", "DHWIO", "NDHWC"),
                        matmul_dtype=matmul_dtype) is not None
-        for part, lo, hi in zip(parts, bounds[:-1], bounds[1:]))
+        for part, kernel in zip(parts, part_kernels(parts, rhs)))
+
+
+def part_kernels(parts, rhs) -> list:
+    """``rhs`` [kx, ky, kz, sum C_i, O] cut along its input channels into one kernel
+    [kx, ky, kz, C_i, O] per part [B, X, Y, Z, C_i], in order.
+
+    Raises:
+      ValueError: the parts' channels do not add up to the kernel's inputs.
+    """
+    total = sum(part.shape[-1] for part in parts)
+    if total != rhs.shape[3]:
+        raise ValueError(f"part_kernels (vtp_jax/ops/conv3d.py): the parts have "
+                         f"{total} channels in all, the kernel {rhs.shape[3]} inputs")
+    kernels, lo = [], 0
+    for part in parts:
+        kernels.append(rhs[:, :, :, lo:lo + part.shape[-1]])
+        lo += part.shape[-1]
+    return kernels
 
 
 def _runs_winograd(lhs, rhs, window_strides, padding, lhs_dilation, rhs_dilation,
