@@ -41,21 +41,24 @@ def test_v2v_point_groups_reach_its_convs_and_change_no_value(getkey, monkeypatc
     one x-group): more products, the same volumes."""
     from vtp_jax.ops import conv3d
 
-    monkeypatch.setattr(conv3d, "WINOGRAD_MIN_CHANNELS", 1)
-    monkeypatch.setattr(conv3d, "WINOGRAD_MIN_VOXELS", 1)
     x = jax.random.uniform(getkey(), (1, 8, 8, 8, 3))
     nets = {g: V2VNet(2, widths=TINY, front_kernel=3, point_groups=g) for g in (1, 9)}
-    variables = nets[1].init(getkey(), x, train=False)
+    # The parameters do not depend on how the convs run: init before the floors drop,
+    # under jit (eager, the Winograd path compiles each of its many small ops apart).
+    variables = jax.jit(lambda k: nets[1].init(k, x, train=False))(getkey())
+    monkeypatch.setattr(conv3d, "WINOGRAD_MIN_CHANNELS", 1)
+    monkeypatch.setattr(conv3d, "WINOGRAD_MIN_VOXELS", 1)
 
     def dots(net):
         return count_primitive(lambda v: net.apply(v, x, train=False), "dot_general",
                                variables)
 
+    def volumes(net):
+        return np.asarray(jax.jit(lambda v: net.apply(v, x, train=False))(variables))
+
     assert V2VNet(2).point_groups == 16
     assert dots(nets[9]) > dots(nets[1])
-    np.testing.assert_allclose(np.asarray(nets[9].apply(variables, x, train=False)),
-                               np.asarray(nets[1].apply(variables, x, train=False)),
-                               rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(volumes(nets[9]), volumes(nets[1]), rtol=1e-6, atol=1e-7)
 
 
 def test_prn_masked_and_one_at_a_time(getkey):
