@@ -252,6 +252,10 @@ def main() -> None:
     p.add_argument("--ablations-16", type=pathlib.Path,
                    default=REPO / "results" / "ablations_16.json",
                    help="scripts/ablations.py --cube 16 output (skipped when missing)")
+    p.add_argument("--precision-16", type=pathlib.Path,
+                   default=REPO / "results" / "precision_16.json",
+                   help="scripts/ablations.py --cube 16 --variants both,bf16 output, run on "
+                        "one code version (skipped when missing)")
     p.add_argument("--out", type=pathlib.Path, default=REPO / "RESULTS.md")
     args = p.parse_args()
     checkpoints = {k: v for k, v in (("campus", args.campus), ("shelf", args.shelf),
@@ -303,6 +307,8 @@ def main() -> None:
         *(_ablation_table(args.ablations) if args.ablations.exists() else []),
         *(_ablation_table(args.ablations_16, "The main comparison at the shipped scale")
           if args.ablations_16.exists() else []),
+        *(_ablation_table(args.precision_16, "Mixed precision at the shipped scale")
+          if args.precision_16.exists() else []),
         "## Configs",
         "",
     ]

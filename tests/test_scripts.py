@@ -24,13 +24,17 @@ def test_ablation_command_carries_the_cube_to_the_config():
     assert config.seed == 1 and config.model.name == "voxelpose"
 
 
+def _run(tmp_path, variant, seed, pcp, **extra):
+    return dict(variant=variant, seed=seed, pcp_average=pcp, mpjpe_mm=100.0 + seed,
+                recall_500=99.0, checkpoint_step=1500, head_params=1234,
+                description=f"{variant} head", train_steps_per_sec=1.0,
+                cpn_from="pretrained/campus", cpn_from_step=2000,
+                checkpoint=str(tmp_path / "none"), **extra)
+
+
 def test_ablation_table_states_cube_steps_and_seeds(tmp_path):
     def run(variant, seed, pcp, **extra):
-        return dict(variant=variant, seed=seed, pcp_average=pcp, mpjpe_mm=100.0 + seed,
-                    recall_500=99.0, checkpoint_step=1500, head_params=1234,
-                    description=f"{variant} head", train_steps_per_sec=1.0,
-                    cpn_from="pretrained/campus", cpn_from_step=2000,
-                    checkpoint=str(tmp_path / "none"), **extra)
+        return _run(tmp_path, variant, seed, pcp, **extra)
 
     path = tmp_path / "ablations_16.json"
     path.write_text(json.dumps({"both_s0": run("both", 0, 80.0, cube=16),
@@ -43,6 +47,21 @@ def test_ablation_table_states_cube_steps_and_seeds(tmp_path):
     assert "| both | both head | 1,234 | 2 | 81.00 (80.00, 82.00) |" in text
     assert "| prn | prn head | 1,234 | 1 | 70.00 |" in text
     assert "against the PRN baseline at this budget: PCP 81.0 vs 70.0" in text
+
+
+def test_precision_table_compares_bfloat16_with_float32(tmp_path):
+    path = tmp_path / "precision_16.json"
+    path.write_text(json.dumps({
+        f"{v}_s{s}": _run(tmp_path, v, s, pcp, cube=16)
+        for v, s, pcp in (("both", 0, 90.0), ("bf16", 0, 91.0), ("both", 1, 92.0),
+                          ("bf16", 1, 94.0))}))
+    text = "\n".join(_load("make_results")._ablation_table(
+        path, "Mixed precision at the shipped scale"))
+    assert text.startswith("## Mixed precision at the shipped scale (CPU scale")
+    assert "| both | both head | 1,234 | 2 | 91.00 (90.00, 92.00) |" in text
+    assert "| bf16 | bf16 head | 1,234 | 2 | 92.50 (91.00, 94.00) |" in text
+    assert "PCP 92.5 against 91.0 in float32 at the same budget" in text
+    assert "PRN baseline" not in text
 
 
 def test_ablation_descriptions_follow_the_cube():
