@@ -1,5 +1,6 @@
 """The result scripts' bookkeeping: ablation commands and the generated ablation table."""
 
+import functools
 import importlib.util
 import json
 import pathlib
@@ -33,8 +34,7 @@ def _run(tmp_path, variant, seed, pcp, **extra):
 
 
 def test_ablation_table_states_cube_steps_and_seeds(tmp_path):
-    def run(variant, seed, pcp, **extra):
-        return _run(tmp_path, variant, seed, pcp, **extra)
+    run = functools.partial(_run, tmp_path)
 
     path = tmp_path / "ablations_16.json"
     path.write_text(json.dumps({"both_s0": run("both", 0, 80.0, cube=16),
