@@ -125,9 +125,12 @@ def _panoptic_table(rows: list[dict]) -> list[str]:
 
 def _ablation_table(path: pathlib.Path, title: str = "Ablations") -> list[str]:
     """The ablation section from ``scripts/ablations.py``'s JSON (one row per variant;
-    mean over seeds, the per-seed values in brackets where there are several)."""
+    mean over seeds, the per-seed values in brackets where there are several); none
+    where the file is missing."""
     from configs import campus_ablation
 
+    if not path.exists():
+        return []
     runs = json.loads(path.read_text())
     by_variant = {}
     for r in runs.values():
@@ -304,11 +307,9 @@ def main() -> None:
         "![curves](results/curves.png)",
         "",
         *_panoptic_table(rows),
-        *(_ablation_table(args.ablations) if args.ablations.exists() else []),
-        *(_ablation_table(args.ablations_16, "The main comparison at the shipped scale")
-          if args.ablations_16.exists() else []),
-        *(_ablation_table(args.precision_16, "Mixed precision at the shipped scale")
-          if args.precision_16.exists() else []),
+        *_ablation_table(args.ablations),
+        *_ablation_table(args.ablations_16, "The main comparison at the shipped scale"),
+        *_ablation_table(args.precision_16, "Mixed precision at the shipped scale"),
         "## Configs",
         "",
     ]

@@ -62,6 +62,7 @@ def test_precision_table_compares_bfloat16_with_float32(tmp_path):
     assert "| bf16 | bf16 head | 1,234 | 2 | 92.50 (91.00, 94.00) |" in text
     assert "PCP 92.5 against 91.0 in float32 at the same budget" in text
     assert "PRN baseline" not in text
+    assert _load("make_results")._ablation_table(tmp_path / "missing.json") == []
 
 
 def test_ablation_descriptions_follow_the_cube():
