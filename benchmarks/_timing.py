@@ -7,6 +7,7 @@ JAX; PyTorch CPU ops are synchronous). Times are wall-clock seconds (``perf_coun
 import contextlib
 import dataclasses
 import os
+import pathlib
 import resource
 import statistics
 import sys
@@ -15,6 +16,7 @@ from collections.abc import Callable, Mapping, Sequence
 
 import _cpu_load
 
+REPO = pathlib.Path(__file__).resolve().parent.parent
 MATMUL_N = 4096  # float32 N x N x N matmul used as this CPU's reachable peak FLOP/s
 # float32s streamed through memory for this machine's reachable bandwidth (256 MiB, far
 # beyond any cache; 45-180 MB arrays gave the same rate on the 2-core AMD EPYC Zen 4).
@@ -386,6 +388,35 @@ def apply_host_memory_flag(args) -> bool:
     kept_heap = False if args.default_malloc else host_memory.keep_freed_host_memory()
     print(f"host memory: {'kept heap (vtp_jax.host_memory)' if kept_heap else 'glibc default'}")
     return kept_heap
+
+
+def add_matmul_dtype_flag(parser) -> None:
+    """``--matmul-dtype``: the JAX heads' Dense products (``VTPHead.matmul_dtype``);
+    ``matmul_dtype_of(preset, args)`` after parsing. PyTorch stays float32."""
+    parser.add_argument("--matmul-dtype", choices=("config", "float32", "bfloat16"),
+                        default="config",
+                        help="JAX heads' Dense products (VTPHead.matmul_dtype): as the "
+                             "project's CPU configs train the preset (config, the default: "
+                             "bfloat16 for cpu-small, configs/common.apply_cpu_scale; "
+                             "float32 for the others), or as given; torch stays float32")
+
+
+def config_matmul_dtype(preset: str) -> str:
+    """The Dense products' precision the project's CPU-scale configs train ``preset``
+    with (``configs.common.apply_cpu_scale``), float32 for a preset they do not use."""
+    sys.path.insert(0, str(REPO))
+    from configs import common
+
+    config = common.base_config()
+    common.apply_cpu_scale(config)
+    if config.model.head_preset != preset:
+        return "float32"
+    return config.model.head_options.get("matmul_dtype", "float32")
+
+
+def matmul_dtype_of(preset: str, args) -> str:
+    """``--matmul-dtype`` resolved for ``preset``."""
+    return config_matmul_dtype(preset) if args.matmul_dtype == "config" else args.matmul_dtype
 
 
 def conv_paths() -> dict:

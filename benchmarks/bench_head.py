@@ -28,7 +28,10 @@ frameworks: same computation):
 %peak is the median over rounds of step FLOP/s over the matmul rate; for the presets
 with a %peak target (``released``, ``paper``) each round times the matmul too, in each
 framework, and the step is set against its own round's rate (the JSON keeps them).
-torch uses 2 threads.
+torch uses 2 threads. The JAX head's Dense products run in the precision the project's
+configs train the preset with (``--matmul-dtype config``: bfloat16 operands with float32
+sums at cpu-small, ``configs/common.apply_cpu_scale``; float32 for the others), PyTorch's
+in float32, the released code's precision.
 
 The PyTorch side needs the ``bench-torch`` extra (torch 2.13.0 CPU,
 sinkhorn-transformer 0.11.4); ``--framework jax`` runs without it.
@@ -200,13 +203,15 @@ def bench_preset(preset, args, peaks):
     cubes, gt = _inputs(preset, args.batch)
     frameworks = ["jax", "torch"] if args.framework == "both" else [args.framework]
     built = {}
+    matmul_dtype = _timing.matmul_dtype_of(preset, args)
     for fw in frameworks:
         if fw == "jax":
-            built[fw] = build_jax(preset, cubes, gt, args.forward_only, args.matmul_dtype)
+            print(f"[{preset}] JAX Dense products: {matmul_dtype}")
+            built[fw] = build_jax(preset, cubes, gt, args.forward_only, matmul_dtype)
         else:
             built[fw] = build_torch(preset, cubes, gt, args.forward_only)
     result = {"preset": preset, "batch": args.batch, "num_joints": NUM_JOINTS,
-              "jax_matmul_dtype": args.matmul_dtype,
+              "jax_matmul_dtype": matmul_dtype,
               **{fw: built[fw][0] for fw in frameworks}}
     if len(frameworks) == 2:
         pj, pt = built["jax"][0]["params"], built["torch"][0]["params"]
@@ -300,9 +305,7 @@ def main():
                         help="timed 4096^2 matmuls per framework at the start (0: skip them "
                              "and the matmuls in released's and paper's rounds)")
     parser.add_argument("--torch-threads", type=int, default=2)
-    parser.add_argument("--matmul-dtype", choices=("float32", "bfloat16"), default="float32",
-                        help="JAX head's Dense products (VTPHead.matmul_dtype); torch stays "
-                             "float32")
+    _timing.add_matmul_dtype_flag(parser)
     _timing.add_run_setting_flags(parser)
     parser.add_argument("--json", type=pathlib.Path, default=None)
     args = parser.parse_args()

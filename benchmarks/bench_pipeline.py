@@ -12,6 +12,8 @@ heatmaps are random and the weights untrained, so the proposal scores mean nothi
 ``--valid N`` times a frame with N valid proposals instead (a Shelf frame holds up to
 4 people): the JAX threshold is set between this frame's N-th and (N+1)-th scores, and
 both frameworks run the head for those N only, as the reference does at inference.
+The JAX heads' Dense products run in the precision the project's configs train the
+preset with (``--matmul-dtype``, as in ``bench_head.py``), PyTorch's in float32.
 
 JAX: ``vtp_jax.models.detector.VTPNet`` jitted in eval mode (``frame``), and each stage
 jitted on its own to give its share; the convs' transformed kernels (the CPN's FFT
@@ -83,10 +85,11 @@ def valid_threshold(scores, valid: int) -> float:
     return float(0.5 * (scores[valid - 1] + scores[valid]))
 
 
-def _jax_frame(preset, heatmaps_np, cameras, runs, warmup, settle_fn, valid):
+def _jax_frame(preset, heatmaps_np, cameras, runs, warmup, settle_fn, valid,
+               matmul_dtype="float32"):
     """Builds the jitted frame and stage functions; returns (info, frame_fn, stage_fns)."""
     capture = VoxelGrid(CAPTURE["center_mm"], CAPTURE["size_mm"], CAPTURE["shape"])
-    head = vtp_head_preset(preset, NUM_JOINTS)
+    head = vtp_head_preset(preset, NUM_JOINTS, matmul_dtype=matmul_dtype)
     cube = VoxelGrid(CAPTURE["center_mm"], CUBE_SIZE_MM, tuple(head.cube_shape))
     net = VTPNet(head=head, capture_grid=capture, cube_grid=cube, input_wh=INPUT_WH,
                  max_proposals=MAX_PROPOSALS, threshold=float("-inf"))
@@ -202,13 +205,15 @@ def _torch_frame(preset, heatmaps_np, cameras, valid):
 def bench_preset(preset, args, heatmaps, cameras):
     frameworks = ["jax", "torch"] if args.framework == "both" else [args.framework]
     result = {"preset": preset, "cube_shape": VTP_HEAD_PRESETS[preset]["cube_shape"],
-              "valid_proposals": args.valid}
+              "valid_proposals": args.valid,
+              "jax_matmul_dtype": _timing.matmul_dtype_of(preset, args)}
     fns = {}
     torch_stages = None
     if "jax" in frameworks:
+        print(f"[{preset}] JAX heads' Dense products: {result['jax_matmul_dtype']}")
         result["jax"], fns["jax"] = _jax_frame(preset, heatmaps, cameras, args.runs,
                                                args.warmup, _timing.settle_fn(args),
-                                               args.valid)
+                                               args.valid, result["jax_matmul_dtype"])
     if "torch" in frameworks:
         result["torch"], fns["torch"], torch_stages = _torch_frame(preset, heatmaps, cameras,
                                                                    args.valid)
@@ -250,6 +255,7 @@ def main():
                         help="valid proposals of the frame (default all: the worst case)")
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--torch-threads", type=int, default=2)
+    _timing.add_matmul_dtype_flag(parser)
     _timing.add_run_setting_flags(parser)
     parser.add_argument("--json", type=pathlib.Path, default=None)
     args = parser.parse_args()

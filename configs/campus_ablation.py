@@ -29,7 +29,9 @@ from configs import campus, common
 # The base head starts its soft-argmax smooth (output_scale_init, vtp_head.VTPHead):
 # with the released init (BN scale 1, variant released_init) a 600-step head reaches
 # PCP ~32, with 0.01 ~77, so every comparison below would measure the slow start.
-BASE = {"bucket_size": 48, "output_scale_init": 0.01}
+# The base stays float32, the precision the recorded runs were trained in; the CPU
+# configs' bfloat16 products (common.apply_cpu_scale) are the "bf16" variant.
+BASE = {"bucket_size": 48, "output_scale_init": 0.01, "matmul_dtype": "float32"}
 VARIANTS = {
     "both": {},
     "released_init": {"output_scale_init": 1.0},
@@ -43,7 +45,8 @@ VARIANTS = {
     "local": {"attention": "local"},
     "dense": {"attention": "dense"},
     # Not in the paper: the transformer's Dense products in bfloat16 (float32 sums), a
-    # speed option (benchmarks/RESULTS.md) whose accuracy cost this measures.
+    # speed option (benchmarks/RESULTS.md) whose accuracy cost this measures, and the
+    # precision of the CPU configs (common.apply_cpu_scale).
     "bf16": {"matmul_dtype": "bfloat16"},
     "prn": None,  # the VoxelPose PRN baseline
 }

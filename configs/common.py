@@ -201,8 +201,9 @@ def apply_cpu_scale(c, *, voxelpose: bool = False) -> None:
     """Shrinks a paper-scale config to train in about an hour on 2 CPU cores: a
     40x40x12-voxel CPN grid (about 200 mm pitch on Shelf), 16^3 person cubes (133 mm
     pitch), the ``cpu-small`` head with a smooth soft-argmax start
-    (``output_scale_init=0.01``), narrower V2V widths with a k3 front conv, 1-5 people
-    per scene and 5 proposal slots (every slot costs a head evaluation), batch 1."""
+    (``output_scale_init=0.01``) and bfloat16 Dense products (``matmul_dtype``, float32
+    sums), narrower V2V widths with a k3 front conv, 1-5 people per scene and 5 proposal
+    slots (every slot costs a head evaluation), batch 1."""
     c.space.cpn_shape = (40, 40, 12)  # voxels
     c.cube.shape = (16, 16, 16)  # voxels over the 2000 mm cube
     c.model.cpn_widths = (8, 16, 32, 64)
@@ -212,7 +213,16 @@ def apply_cpu_scale(c, *, voxelpose: bool = False) -> None:
         # Start the beta = 100 soft-argmax smooth instead of as an argmax (the released
         # init): at 600 steps a head reaches Campus PCP ~77 instead of ~32
         # (RESULTS.md ablations).
-        c.model.head_options = ml_collections.ConfigDict({"output_scale_init": 0.01})
+        # Not in the reference, which runs float32: the embedding's and transformer's
+        # Dense products take bfloat16 operands (float32 sums). At this scale it cost no
+        # accuracy (RESULTS.md "Mixed precision": Campus PCP 93.2 against 92.5 at 16^3,
+        # 77.6 against 76.7 at 12^3, two seeds each) and made the head's train step
+        # ~1.14x faster on the project's Zen 4 (benchmarks/RESULTS.md, sessions 26-27).
+        # A CPU without bfloat16 products (no AVX512-BF16 or AMX) may run it slower:
+        # --config.model.head_options.matmul_dtype=float32 restores the reference's
+        # precision (runs saved without the key, e.g. pretrained/, load as float32).
+        c.model.head_options = ml_collections.ConfigDict(
+            {"output_scale_init": 0.01, "matmul_dtype": "bfloat16"})
     c.data.num_people = (1, 5)
     c.data.max_people = 5
     c.model.max_proposals = 5

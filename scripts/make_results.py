@@ -217,7 +217,9 @@ def _ablation_table(path: pathlib.Path, title: str = "Ablations") -> list[str]:
     if "bf16" in by_variant:
         lines += ["", f"Mixed precision (`bf16`: the transformer's Dense products in bfloat16 "
                   f"with float32 sums): PCP {mean_pcp('bf16'):.1f} against "
-                  f"{mean_pcp('both'):.1f} in float32 at the same budget."]
+                  f"{mean_pcp('both'):.1f} in float32 at the same budget. The CPU configs "
+                  "(`configs/common.apply_cpu_scale`) train with it; the shipped models "
+                  "predate that and run in float32."]
     return lines + [""]
 
 

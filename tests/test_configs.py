@@ -1,11 +1,14 @@
 """Every config variant validates; invalid configs fail at start with the field named."""
 
+import pathlib
+
 import pytest
 
 from configs import campus, campus_ablation, common, demo, panoptic, shelf, smoke
 from vtp_jax.training import experiment
 from vtp_jax.training.experiment import ConfigError, validate_config
 
+REPO = pathlib.Path(__file__).resolve().parent.parent
 
 VARIANTS = [(shelf, ""), (shelf, "paper"), (shelf, "cpu"), (shelf, "voxelpose"),
             (shelf, "cpu,voxelpose"), (campus, ""), (campus, "paper"), (campus, "cpu"),
@@ -42,6 +45,27 @@ def test_fine_tune_and_ablation_variants_set_warm_starts():
     assert a.model.name == "voxelpose" and a.seed == 1 and tuple(a.train.freeze) == ("cpn",)
     assert tuple(a.train.init_modules) == ("cpn",) and a.train.init_from
     assert campus_ablation.get_config("variant=local").model.head_options.attention == "local"
+
+
+def test_cpu_configs_train_bfloat16_products_and_saved_float32_runs_stay_float32():
+    """The CPU configs' heads take bfloat16 Dense products (common.apply_cpu_scale); the
+    ablations' base and the shipped models, whose configs predate the key, stay float32."""
+    for config in (campus.get_config("cpu"), shelf.get_config("cpu"), panoptic.get_config("cpu"),
+                   shelf.get_config("cpu,init_from=pretrained/campus")):
+        assert experiment.build_model(config).head.matmul_dtype == "bfloat16"
+    for variant, dtype in (("both", "float32"), ("bf16", "bfloat16")):
+        config = campus_ablation.get_config(f"variant={variant},cube=16")
+        assert experiment.build_model(config).head.matmul_dtype == dtype
+    shipped = sorted((REPO / "pretrained").glob("*/config.json"))
+    assert len(shipped) == 3
+    for path in shipped:
+        config = experiment.load_run_config(path.parent)
+        assert "matmul_dtype" not in config.model.head_options, path
+        assert experiment.build_model(config).head.matmul_dtype == "float32", path
+    # The documented way back to the reference's precision for a new CPU run.
+    config = campus.get_config("cpu")
+    config.model.head_options.matmul_dtype = "float32"
+    assert experiment.build_model(config).head.matmul_dtype == "float32"
 
 
 def test_cpn_from_trains_a_fresh_head_on_a_frozen_cpn_with_the_full_schedule():

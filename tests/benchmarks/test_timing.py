@@ -146,3 +146,23 @@ def test_utilisation_sets_each_round_against_its_own_matmul_rate():
     assert got != pytest.approx(1000.0 / np.median(step_s) / np.median(rates))
     with pytest.raises(ValueError, match="one matmul rate per step time"):
         _timing.utilisation(1.0, [1.0, 2.0], [1.0])
+
+
+@pytest.mark.parametrize("preset, expected", [("cpu-small", "bfloat16"), ("cpu-tiny", "float32"),
+                                              ("released", "float32"), ("paper", "float32")])
+def test_benchmarks_run_each_head_in_the_precision_the_configs_train_it(preset, expected):
+    import argparse
+
+    from configs import campus, demo, panoptic, shelf
+
+    parser = argparse.ArgumentParser()
+    _timing.add_matmul_dtype_flag(parser)
+    assert _timing.matmul_dtype_of(preset, parser.parse_args([])) == expected
+    # The CPU configs the benchmark stands for build their head in that precision.
+    for config in (campus.get_config("cpu"), shelf.get_config("cpu"),
+                   panoptic.get_config("cpu"), demo.get_config()):
+        if config.model.head_preset == preset:
+            assert config.model.head_options.get("matmul_dtype", "float32") == expected
+    for given in ("float32", "bfloat16"):
+        args = parser.parse_args(["--matmul-dtype", given])
+        assert _timing.matmul_dtype_of(preset, args) == given
