@@ -404,7 +404,8 @@ def add_matmul_dtype_flag(parser) -> None:
 def config_matmul_dtype(preset: str) -> str:
     """The Dense products' precision the project's CPU-scale configs train ``preset``
     with (``configs.common.apply_cpu_scale``), float32 for a preset they do not use."""
-    sys.path.insert(0, str(REPO))
+    if str(REPO) not in sys.path:  # configs/ is a top-level folder, not installed
+        sys.path.insert(0, str(REPO))
     from configs import common
 
     config = common.base_config()

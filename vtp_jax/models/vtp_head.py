@@ -94,6 +94,8 @@ class VTPHead(nn.Module):
         ``vtp_jax.ops.conv3d.MATMUL_MIN_CHANNELS`` input and output channels (the
         128 -> 256 conv of the released branch). The other convolutions, the attention
         op, BatchNorm and the soft-argmax stay float32; parameters are float32 either way.
+        The project's CPU configs (``configs/common.apply_cpu_scale``) train with
+        "bfloat16", at no accuracy cost there (RESULTS.md "Mixed precision").
       bn_axis_name: forwarded to the masked BatchNorms.
       eval_chunk: proposals per step of the eval forward (``train=False``; None: all at
         once). There BatchNorm uses its running statistics, so proposals are independent
