@@ -1,5 +1,6 @@
 """Every config variant validates; invalid configs fail at start with the field named."""
 
+import os
 import pathlib
 
 import pytest
@@ -62,10 +63,29 @@ def test_cpu_configs_train_bfloat16_products_and_saved_float32_runs_stay_float32
         config = experiment.load_run_config(path.parent)
         assert "matmul_dtype" not in config.model.head_options, path
         assert experiment.build_model(config).head.matmul_dtype == "float32", path
-    # The documented way back to the reference's precision for a new CPU run.
-    config = campus.get_config("cpu")
-    config.model.head_options.matmul_dtype = "float32"
-    assert experiment.build_model(config).head.matmul_dtype == "float32"
+
+
+def test_train_cli_overrides_the_precision_and_names_a_bad_one(tmp_path):
+    """The documented override (README "Mixed precision") reaches train.py's config; a
+    typo stops the run at start with the field named, before anything is written."""
+    import subprocess
+    import sys
+
+    script = ("import sys; sys.argv[1:] = {argv!r}; import train; from absl import app; "
+              "train.main = lambda _: print(train.FLAGS.config.model.head_options.matmul_dtype); "
+              "app.run(train.main)")
+    argv = ["--config", "configs/campus.py:cpu", "--workdir", str(tmp_path / "run"),
+            "--config.model.head_options.matmul_dtype=float32"]
+    out = subprocess.run([sys.executable, "-c", script.format(argv=argv)], cwd=REPO,
+                         capture_output=True, text=True, check=True, timeout=120)
+    assert out.stdout.strip() == "float32"
+    argv[-1] = "--config.model.head_options.matmul_dtype=fp32"
+    bad = subprocess.run([sys.executable, "train.py", *argv], cwd=REPO, capture_output=True,
+                         text=True, timeout=300, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert bad.returncode == 1, bad.stderr[-2000:]
+    assert ("train.py: invalid config: config.model.head_options.matmul_dtype='fp32': "
+            "expected one of ('float32', 'bfloat16')") in bad.stderr
+    assert not (tmp_path / "run").exists() or not any((tmp_path / "run").iterdir())
 
 
 def test_cpn_from_trains_a_fresh_head_on_a_frozen_cpn_with_the_full_schedule():
@@ -136,6 +156,8 @@ def _broken(**changes):
     ({"model.head_preset": "huge"}, r"model.head_preset"),
     ({"space.cpn_shape": (16, 16)}, r"space.cpn_shape"),
     ({"model.cpn_refine": "parabola"}, r"model.cpn_refine.*gaussian"),
+    ({"model.head_options.matmul_dtype": "fp16"},
+     r"model.head_options.matmul_dtype='fp16'.*'float32', 'bfloat16'"),
 ])
 def test_invalid_configs_name_the_field(changes, message):
     with pytest.raises(ConfigError, match=message):

@@ -237,6 +237,13 @@ def validate_config(config, cameras: Camera | None = None) -> None:
             raise ConfigError(f"config.model.head_preset={m.head_preset!r}: expected one of "
                               f"{sorted(VTP_HEAD_PRESETS)}")
         head = {**VTP_HEAD_PRESETS[m.head_preset], **dict(m.head_options)}
+        from vtp_jax.ops.mixed_matmul import MATMUL_DTYPES
+
+        # A command-line override (--config.model.head_options.matmul_dtype=...) is the
+        # documented way to pick the precision: a typo fails here, not at tracing.
+        if head.get("matmul_dtype", "float32") not in MATMUL_DTYPES:
+            raise ConfigError(f"config.model.head_options.matmul_dtype="
+                              f"{head['matmul_dtype']!r}: expected one of {MATMUL_DTYPES}")
         tokens = int(np.prod(c.shape))
         bucket = int(head.get("bucket_size", 0))
         if head.get("attention", "sinkhorn") in ("sinkhorn", "local") and tokens % bucket:
