@@ -39,6 +39,10 @@ flags.DEFINE_string("out", None, "Write the results JSON here.")
 flags.DEFINE_string("viz", None, "shelf/campus/campus_projected: write the scene (GT dashed), "
                     "overlay and CPN-volume figures of the first 3 frames to this folder.")
 flags.mark_flags_as_required(["checkpoint"])
+# absl matches flag names exactly, while the docs and the project's argparse CLIs spell
+# them with dashes: each underscored flag also answers to its dashed name.
+for _name in ("data_dir", "pred_2d", "use_gt_roots", "cpn_refine"):
+    flags.DEFINE_alias(_name.replace("_", "-"), _name)
 
 
 def main(argv):
