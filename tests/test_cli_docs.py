@@ -2,16 +2,14 @@
 names exactly: a documented ``--data-dir`` that only exists as ``--data_dir`` fails)."""
 
 import json
-import pathlib
 import re
-import subprocess
-import sys
 
 import pytest
+from conftest import REPO_ROOT, run_python
 
-REPO = pathlib.Path(__file__).resolve().parent.parent
-DOCS = [REPO / "README.md", REPO / "train.py", REPO / "evaluate.py",
-        *sorted((REPO / "configs").glob("*.py")), *sorted((REPO / "pretrained").glob("*/MODEL.md"))]
+DOCS = [REPO_ROOT / "README.md", REPO_ROOT / "train.py", REPO_ROOT / "evaluate.py",
+        *sorted((REPO_ROOT / "configs").glob("*.py")),
+        *sorted((REPO_ROOT / "pretrained").glob("*/MODEL.md"))]
 # absl CLIs: the flag names they answer to, aliases included, from a fresh process (train.py
 # and evaluate.py both define --config, so they cannot share one).
 _ABSL_NAMES = "import json, {module}; from absl import flags; print(json.dumps(list(flags.FLAGS)))"
@@ -23,7 +21,7 @@ def _commands(cli: str) -> list[tuple[str, str]]:
     for path in DOCS:
         text = path.read_text().replace("\\\n", " ")
         for match in re.finditer(rf"python {re.escape(cli)}(?P<args>[^\n`]*)", text):
-            found.append((path.relative_to(REPO).as_posix(), match["args"]))
+            found.append((path.relative_to(REPO_ROOT).as_posix(), match["args"]))
     return found
 
 
@@ -33,9 +31,7 @@ def _flag_names(args: str) -> list[str]:
 
 @pytest.mark.parametrize("cli, module", [("train.py", "train"), ("evaluate.py", "evaluate")])
 def test_documented_absl_flags_exist(cli, module):
-    out = subprocess.run([sys.executable, "-c", _ABSL_NAMES.format(module=module)], cwd=REPO,
-                         capture_output=True, text=True, check=True, timeout=120)
-    defined = set(json.loads(out.stdout))
+    defined = set(json.loads(run_python(_ABSL_NAMES.format(module=module)).stdout))
     commands = _commands(cli)
     assert len(commands) >= 5, commands  # the scan finds the docs' commands
     for where, args in commands:
@@ -63,6 +59,4 @@ def test_evaluate_answers_to_dashed_and_underscored_names():
             "flags.FLAGS(['evaluate.py', '--checkpoint', 'x', '--data-dir', 'd', "
             "'--pred_2d', 'p', '--use-gt-roots', '--cpn-refine', 'gaussian']); "
             "f = flags.FLAGS; print(f.data_dir, f.pred_2d, f.use_gt_roots, f.cpn_refine)")
-    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
-                         check=True, timeout=120)
-    assert out.stdout.split() == ["d", "p", "True", "gaussian"]
+    assert run_python(code).stdout.split() == ["d", "p", "True", "gaussian"]

@@ -1,15 +1,15 @@
 """Every config variant validates; invalid configs fail at start with the field named."""
 
 import os
-import pathlib
+import subprocess
+import sys
 
 import pytest
+from conftest import REPO_ROOT, run_python
 
 from configs import campus, campus_ablation, common, demo, panoptic, shelf, smoke
 from vtp_jax.training import experiment
 from vtp_jax.training.experiment import ConfigError, validate_config
-
-REPO = pathlib.Path(__file__).resolve().parent.parent
 
 VARIANTS = [(shelf, ""), (shelf, "paper"), (shelf, "cpu"), (shelf, "voxelpose"),
             (shelf, "cpu,voxelpose"), (campus, ""), (campus, "paper"), (campus, "cpu"),
@@ -57,7 +57,7 @@ def test_cpu_configs_train_bfloat16_products_and_saved_float32_runs_stay_float32
     for variant, dtype in (("both", "float32"), ("bf16", "bfloat16")):
         config = campus_ablation.get_config(f"variant={variant},cube=16")
         assert experiment.build_model(config).head.matmul_dtype == dtype
-    shipped = sorted((REPO / "pretrained").glob("*/config.json"))
+    shipped = sorted((REPO_ROOT / "pretrained").glob("*/config.json"))
     assert len(shipped) == 3
     for path in shipped:
         config = experiment.load_run_config(path.parent)
@@ -68,20 +68,16 @@ def test_cpu_configs_train_bfloat16_products_and_saved_float32_runs_stay_float32
 def test_train_cli_overrides_the_precision_and_names_a_bad_one(tmp_path):
     """The documented override (README "Mixed precision") reaches train.py's config; a
     typo stops the run at start with the field named, before anything is written."""
-    import subprocess
-    import sys
-
     script = ("import sys; sys.argv[1:] = {argv!r}; import train; from absl import app; "
               "train.main = lambda _: print(train.FLAGS.config.model.head_options.matmul_dtype); "
               "app.run(train.main)")
     argv = ["--config", "configs/campus.py:cpu", "--workdir", str(tmp_path / "run"),
             "--config.model.head_options.matmul_dtype=float32"]
-    out = subprocess.run([sys.executable, "-c", script.format(argv=argv)], cwd=REPO,
-                         capture_output=True, text=True, check=True, timeout=120)
-    assert out.stdout.strip() == "float32"
+    assert run_python(script.format(argv=argv)).stdout.strip() == "float32"
     argv[-1] = "--config.model.head_options.matmul_dtype=fp32"
-    bad = subprocess.run([sys.executable, "train.py", *argv], cwd=REPO, capture_output=True,
-                         text=True, timeout=300, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    bad = subprocess.run([sys.executable, "train.py", *argv], cwd=REPO_ROOT, capture_output=True,
+                         text=True, timeout=300, check=False,
+                         env={**os.environ, "JAX_PLATFORMS": "cpu"})
     assert bad.returncode == 1, bad.stderr[-2000:]
     assert ("train.py: invalid config: config.model.head_options.matmul_dtype='fp32': "
             "expected one of ('float32', 'bfloat16')") in bad.stderr
